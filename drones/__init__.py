@@ -1,0 +1,1 @@
+"""The vehicles: physical models and onboard software (motors, controller, estimator)."""

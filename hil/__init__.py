@@ -1,0 +1,1 @@
+"""The swappable hardware interface (`Fleet`), its backends, and everything that crosses it."""
