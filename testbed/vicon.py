@@ -1,0 +1,318 @@
+"""Simulated VICON motion capture: late, noisy and gappy poses of N rigid bodies.
+
+A real motion-capture system strobes its cameras at a fixed rate, reconstructs every tracked body
+of a frame, and streams the whole frame to the ground computer (the DataStream SDK, then a ROS
+bridge such as ``vicon_bridge``). This module reproduces what the ground side sees:
+
+- **rate**: frames on the nominal schedule ``k / rate_hz`` (k = 0, 1, ...) of simulated time. The
+  simulator can only sample poses at its physics steps, so a frame is captured at the first
+  :meth:`Vicon.update` call at or after its nominal time, and its *capture time* is the time of that
+  call (the time of the true pose used). At 240 Hz physics and 100 Hz VICON the capture instants are
+  therefore quantised to the 1/240 s step; the mean rate is exact. If calls are coarser than a frame
+  period, missed frames are skipped (one frame per call at most), as a late bridge would.
+- **latency**: every body of one frame arrives together (a frame is one network message), at
+  ``arrival = capture + latency_s + u``, ``u`` uniform on ``[-jitter_s, +jitter_s]`` drawn once per
+  frame, so the mean latency is exactly ``latency_s``. A real bridge reads one ordered stream, so a
+  frame never overtakes an earlier one: ``arrival_k = max(arrival_k, arrival_{k-1})``. While
+  ``2 * jitter_s`` is at most one frame period (the defaults: 2 ms against 10 ms) that clamp never
+  acts and the measured mean latency equals ``latency_s``; larger jitter (fault rehearsal) queues
+  frames behind late ones, adding delay, as a real stream does.
+- **noise**: position noise is Gaussian, ``position_noise_m`` standard deviation per axis;
+  attitude noise is a small random rotation whose rotation vector (body frame) is Gaussian with
+  ``attitude_noise_rad`` per axis, applied as ``q_measured = q_true * dq`` and re-normalised.
+- **dropouts**: on a dropout nothing is published for that body (no stale or NaN sample), as
+  ``vicon_bridge`` does for an occluded subject. Three causes: a random per-body, per-frame loss
+  (``dropout_probability``); occlusion bursts per body, a Poisson process of ``occlusion_rate_hz``
+  with exponentially distributed durations of mean ``occlusion_mean_s`` (in continuous time,
+  independent of the frame rate); and scheduled per-vehicle ``blackouts`` for fault rehearsal
+  (start inclusive, end exclusive). A whole frame may also be lost (``frame_loss_probability``).
+
+Defaults match a well-set-up lab. Merriaux et al., "A Study of Vicon System Positioning
+Performance", Sensors 17(7):1591, 2017: static mean absolute error 0.15 mm, variability below
+0.025 mm, dynamic error below 2 mm; the default 0.5 mm standard deviation is the moving-body
+figure. End-to-end latency of an optical system measured at the control host at ETH Zurich
+(Qualisys, 200 Hz): 6-7 ms; VICON's own processing is a few ms, a ROS bridge adds 1-2 ms, hence
+6 ms +/- 1 ms. Attitude from markers about 0.1 m apart at 0.5 mm gives about 0.005 rad per marker
+pair, averaged over 4-5 markers about 0.002 rad. Occlusions in a well-covered volume are rare and
+short (one 0.1 s burst per body per 100 s, 0.1 % random body losses).
+
+API (all arrays indexed by body ``i`` = row of the positions passed to :meth:`Vicon.update`)::
+
+    vicon = Vicon(ViconConfig(), n_bodies=4, rng=np.random.default_rng(seed), names=names)
+    # every physics step, with the true poses (world frame, m, quaternions xyzw body->world):
+    vicon.update(t, positions (N,3), quaternions (N,4))  -> number of samples published (int)
+    vicon.due(t) -> bool                    # is a frame due at t (skip fetching poses otherwise)
+    samples = vicon.arrived(t)              # pops every sample with arrival_time <= t
+    samples.vehicle (M,) int, .positions (M,3), .quaternions (M,4), .capture_times (M,),
+    samples.arrival_times (M,)              # in arrival order, then body index
+    samples.latest(n_bodies)                # the newest sample of each body present
+
+Randomness comes only from the ``numpy.random.Generator`` passed in (give each sensor its own,
+e.g. ``rng.spawn``): the same generator state and the same call times give identical samples.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drones.config import spec
+
+__all__ = ["ViconBlackout", "ViconConfig", "ViconSamples", "Vicon", "quat_multiply", "small_rotation"]
+
+log = logging.getLogger(__name__)
+
+_EPS_T = 1e-9  # s: tolerance when comparing simulated times built from sums of steps
+
+
+@dataclass(frozen=True)
+class ViconBlackout:
+    """No poses of one vehicle for ``start_s <= t < end_s`` (fault rehearsal).
+
+    ``vehicle`` is the body's index, or its name when the :class:`Vicon` is given names.
+    """
+
+    vehicle: int | str
+    start_s: float = field(metadata=spec(ge=0.0, unit="s"))
+    end_s: float = field(metadata=spec(ge=0.0, unit="s"))
+
+    def __post_init__(self) -> None:
+        if not self.end_s > self.start_s:
+            raise ValueError(f"blackout end_s ({self.end_s}) must be after start_s ({self.start_s})")
+        if isinstance(self.vehicle, int) and self.vehicle < 0:
+            raise ValueError(f"blackout vehicle index must be >= 0, got {self.vehicle}")
+
+
+@dataclass(frozen=True)
+class ViconConfig:
+    """Motion-capture parameters (see the module docstring for the model and the sources)."""
+
+    rate_hz: float = field(default=100.0, metadata=spec(gt=0.0, le=2000.0, unit="Hz",
+                           doc="frame rate"))
+    latency_s: float = field(default=0.006, metadata=spec(ge=0.0, le=1.0, unit="s",
+                             doc="mean latency, capture to arrival at the ground computer"))
+    jitter_s: float = field(default=0.001, metadata=spec(ge=0.0, le=1.0, unit="s",
+                            doc="half-width of the uniform latency jitter, drawn per frame"))
+    position_noise_m: float = field(default=0.0005, metadata=spec(ge=0.0, le=1.0, unit="m",
+                                    doc="standard deviation per axis"))
+    attitude_noise_rad: float = field(default=0.002, metadata=spec(ge=0.0, le=0.5, unit="rad",
+                                      doc="standard deviation per axis of the rotation vector"))
+    dropout_probability: float = field(default=0.001, metadata=spec(ge=0.0, le=1.0,
+                                       doc="chance a body is missing from a frame"))
+    frame_loss_probability: float = field(default=0.0, metadata=spec(ge=0.0, le=1.0,
+                                          doc="chance a whole frame is lost"))
+    occlusion_rate_hz: float = field(default=0.01, metadata=spec(ge=0.0, le=100.0, unit="Hz",
+                                     doc="occlusion bursts per body per second"))
+    occlusion_mean_s: float = field(default=0.1, metadata=spec(gt=0.0, le=60.0, unit="s",
+                                    doc="mean duration of an occlusion burst"))
+    blackouts: tuple[ViconBlackout, ...] = field(default=(), metadata=spec())
+
+    def __post_init__(self) -> None:
+        if self.jitter_s > self.latency_s:
+            raise ValueError(
+                f"jitter_s ({self.jitter_s} s) must not exceed latency_s ({self.latency_s} s): "
+                "a sample cannot arrive before it was captured"
+            )
+
+    @property
+    def period_s(self) -> float:
+        """Nominal frame period, s."""
+        return 1.0 / self.rate_hz
+
+
+@dataclass(frozen=True)
+class ViconSamples:
+    """Samples that arrived, in arrival order (then body index); every array has M rows.
+
+    ``vehicle`` (M,) int body index; ``positions`` (M,3) m and ``quaternions`` (M,4) xyzw, world
+    frame; ``capture_times`` and ``arrival_times`` (M,) s of simulated time.
+    """
+
+    vehicle: np.ndarray
+    positions: np.ndarray
+    quaternions: np.ndarray
+    capture_times: np.ndarray
+    arrival_times: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.vehicle.shape[0])
+
+    @classmethod
+    def empty(cls) -> "ViconSamples":
+        return cls(np.zeros(0, dtype=np.intp), np.zeros((0, 3)), np.zeros((0, 4)),
+                   np.zeros(0), np.zeros(0))
+
+    def select(self, rows: np.ndarray) -> "ViconSamples":
+        """The samples at ``rows`` (an index or boolean array)."""
+        return ViconSamples(self.vehicle[rows], self.positions[rows], self.quaternions[rows],
+                            self.capture_times[rows], self.arrival_times[rows])
+
+    def latest(self, n_bodies: int) -> "ViconSamples":
+        """The newest sample (by capture time) of each body present, sorted by body index."""
+        if len(self) == 0:
+            return self
+        order = np.lexsort((self.capture_times, self.vehicle))
+        v = self.vehicle[order]
+        last = np.ones(len(v), dtype=bool)
+        last[:-1] = v[1:] != v[:-1]
+        if np.any(v >= n_bodies):
+            raise ValueError(f"sample of body {int(v.max())} but n_bodies is {n_bodies}")
+        return self.select(order[last])
+
+
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product ``a * b`` of quaternions (..., 4) in (x, y, z, w) order."""
+    ax, ay, az, aw = np.moveaxis(a, -1, 0)
+    bx, by, bz, bw = np.moveaxis(b, -1, 0)
+    return np.stack((
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    ), axis=-1)
+
+
+def small_rotation(rotvec: np.ndarray) -> np.ndarray:
+    """Unit quaternions (..., 4) xyzw of rotation vectors (..., 3) rad (exact, any size)."""
+    angle = np.linalg.norm(rotvec, axis=-1, keepdims=True)
+    half = 0.5 * angle
+    # sin(a/2)/a, with its series near 0 so tiny rotations stay exact
+    k = np.where(angle > 1e-8, np.sin(half) / np.where(angle > 1e-8, angle, 1.0),
+                 0.5 - angle**2 / 48.0)
+    return np.concatenate((rotvec * k, np.cos(half)), axis=-1)
+
+
+class Vicon:
+    """Simulated motion capture of ``n_bodies`` rigid bodies (see the module docstring)."""
+
+    def __init__(self, config: ViconConfig, n_bodies: int, rng: np.random.Generator,
+                 names: tuple[str, ...] | list[str] | None = None) -> None:
+        if n_bodies < 1:
+            raise ValueError(f"n_bodies must be >= 1, got {n_bodies}")
+        if names is not None and len(names) != n_bodies:
+            raise ValueError(f"{len(names)} names given for {n_bodies} bodies")
+        self.config = config
+        self.n_bodies = int(n_bodies)
+        self.names = tuple(names) if names is not None else None
+        self._rng = rng
+        self._next_frame = 0  # index k of the next nominal frame, at k / rate_hz
+        self._last_arrival = -math.inf
+        self._queue: deque[ViconSamples] = deque()
+        self._blackouts = self._resolve_blackouts(config.blackouts)
+        self.frames_captured = 0
+        self.samples_published = 0
+        # occlusion bursts: per body the current or next burst [start, end)
+        self._occ_start = np.full(self.n_bodies, math.inf)
+        self._occ_end = np.full(self.n_bodies, math.inf)
+        if config.occlusion_rate_hz > 0.0:
+            self._occ_start = rng.exponential(1.0 / config.occlusion_rate_hz, self.n_bodies)
+            self._occ_end = self._occ_start + rng.exponential(config.occlusion_mean_s,
+                                                              self.n_bodies)
+
+    def _resolve_blackouts(self, blackouts: tuple[ViconBlackout, ...]) -> np.ndarray:
+        rows = []
+        for b in blackouts:
+            if isinstance(b.vehicle, str):
+                if self.names is None or b.vehicle not in self.names:
+                    raise ValueError(f"blackout of unknown vehicle {b.vehicle!r}; "
+                                     f"known: {self.names}")
+                index = self.names.index(b.vehicle)
+            else:
+                index = b.vehicle
+                if not 0 <= index < self.n_bodies:
+                    raise ValueError(f"blackout of vehicle {index}, but there are "
+                                     f"{self.n_bodies} bodies")
+            rows.append((index, b.start_s, b.end_s))
+        return np.array(rows, dtype=float).reshape(-1, 3)
+
+    @property
+    def next_frame_time(self) -> float:
+        """Nominal time of the next frame, s."""
+        return self._next_frame / self.config.rate_hz
+
+    def due(self, t: float) -> bool:
+        """True when :meth:`update` at ``t`` would capture a frame."""
+        return t + _EPS_T >= self.next_frame_time
+
+    def occluded(self, t: float) -> np.ndarray:
+        """(N,) bool: which bodies are inside an occlusion burst or a blackout at ``t``."""
+        self._advance_occlusions(t)
+        hidden = (self._occ_start <= t) & (t < self._occ_end)
+        for index, start, end in self._blackouts:
+            if start <= t < end:
+                hidden[int(index)] = True
+        return hidden
+
+    def _advance_occlusions(self, t: float) -> None:
+        rate = self.config.occlusion_rate_hz
+        if rate <= 0.0:
+            return
+        while True:
+            past = self._occ_end <= t
+            n = int(np.count_nonzero(past))
+            if n == 0:
+                return
+            self._occ_start[past] = self._occ_end[past] + self._rng.exponential(1.0 / rate, n)
+            self._occ_end[past] = self._occ_start[past] + self._rng.exponential(
+                self.config.occlusion_mean_s, n)
+
+    def update(self, t: float, positions: np.ndarray, quaternions: np.ndarray) -> int:
+        """Offer the true poses at simulated time ``t`` s; capture a frame if one is due.
+
+        ``positions`` (N,3) m and ``quaternions`` (N,4) xyzw, body to world. Returns the number of
+        samples published (0 when no frame was due, or every body dropped out). Call with
+        non-decreasing ``t``.
+        """
+        if not self.due(t):
+            return 0
+        cfg = self.config
+        p = np.asarray(positions, dtype=float)
+        q = np.asarray(quaternions, dtype=float)
+        if p.shape != (self.n_bodies, 3) or q.shape != (self.n_bodies, 4):
+            raise ValueError(f"expected positions ({self.n_bodies}, 3) and quaternions "
+                             f"({self.n_bodies}, 4), got {p.shape} and {q.shape}")
+        # the next nominal frame strictly after t (skips frames missed by coarse calls)
+        self._next_frame = int(math.floor((t + _EPS_T) * cfg.rate_hz)) + 1
+        self.frames_captured += 1
+        rng = self._rng
+        # fixed draw order per frame, whatever is dropped, so a seed gives one sequence
+        frame_lost = rng.random() < cfg.frame_loss_probability
+        jitter = rng.uniform(-cfg.jitter_s, cfg.jitter_s) if cfg.jitter_s > 0.0 else 0.0
+        dropped = rng.random(self.n_bodies) < cfg.dropout_probability
+        dp = rng.standard_normal((self.n_bodies, 3)) * cfg.position_noise_m
+        dr = rng.standard_normal((self.n_bodies, 3)) * cfg.attitude_noise_rad
+        visible = ~(dropped | self.occluded(t))
+        if frame_lost or not visible.any():
+            return 0
+        arrival = max(t + cfg.latency_s + jitter, self._last_arrival)
+        self._last_arrival = arrival
+        idx = np.flatnonzero(visible)
+        qm = quat_multiply(q[idx], small_rotation(dr[idx]))
+        qm /= np.linalg.norm(qm, axis=1, keepdims=True)
+        m = len(idx)
+        self._queue.append(ViconSamples(idx, p[idx] + dp[idx], qm, np.full(m, float(t)),
+                                        np.full(m, arrival)))
+        self.samples_published += m
+        return m
+
+    def arrived(self, t: float) -> ViconSamples:
+        """Pop and return every sample that has arrived by ``t`` s, in arrival order."""
+        out = []
+        while self._queue and self._queue[0].arrival_times[0] <= t + _EPS_T:
+            out.append(self._queue.popleft())
+        if not out:
+            return ViconSamples.empty()
+        if len(out) == 1:
+            return out[0]
+        return ViconSamples(*(np.concatenate([getattr(s, f) for s in out]) for f in
+                              ("vehicle", "positions", "quaternions", "capture_times",
+                               "arrival_times")))
+
+    @property
+    def in_flight(self) -> int:
+        """Number of samples captured but not yet arrived."""
+        return sum(len(s) for s in self._queue)

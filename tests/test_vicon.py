@@ -1,0 +1,252 @@
+"""Simulated VICON: rate, latency, noise, dropouts, occlusion bursts, blackouts, determinism."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from drones.config import ConfigError, from_table
+from testbed.vicon import Vicon, ViconBlackout, ViconConfig, quat_multiply, small_rotation
+
+PHYSICS_HZ = 240.0
+QUIET = dict(dropout_probability=0.0, occlusion_rate_hz=0.0)
+
+
+def random_quaternions(rng: np.random.Generator, n: int) -> np.ndarray:
+    q = rng.standard_normal((n, 4))
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def run(vicon: Vicon, duration: float, rate_hz: float = PHYSICS_HZ, positions=None,
+        quaternions=None):
+    """Step ``vicon`` at ``rate_hz`` for ``duration`` s with fixed poses; return all samples."""
+    n = vicon.n_bodies
+    p = np.zeros((n, 3)) if positions is None else positions
+    q = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)) if quaternions is None else quaternions
+    steps = int(round(duration * rate_hz))
+    for k in range(steps):
+        vicon.update(k / rate_hz, p, q)
+    return vicon.arrived(duration + 10.0)
+
+
+def quat_conj(q):
+    return q * np.array([-1.0, -1.0, -1.0, 1.0])
+
+
+def rotvec(q):
+    """Rotation vectors (n,3) of unit quaternions (n,4) xyzw (w made >= 0)."""
+    q = np.where(q[:, 3:4] < 0, -q, q)
+    s = np.linalg.norm(q[:, :3], axis=1)
+    angle = 2.0 * np.arctan2(s, q[:, 3])
+    k = np.where(s > 1e-12, angle / np.where(s > 1e-12, s, 1.0), 2.0)
+    return q[:, :3] * k[:, None]
+
+
+def test_frames_at_configured_rate_from_240hz_physics():
+    vicon = Vicon(ViconConfig(rate_hz=100.0, **QUIET), 3, np.random.default_rng(1))
+    s = run(vicon, 10.0)
+    assert vicon.frames_captured == 1000
+    caps = np.unique(s.capture_times)
+    assert len(caps) == 1000 and len(s) == 3000
+    dt = np.diff(caps)
+    assert dt.mean() == pytest.approx(0.01, rel=1e-3)
+    # quantised to the physics step: each interval is 2 or 3 steps of 1/240 s
+    assert np.all(np.isin(np.round(dt * PHYSICS_HZ), [2, 3]))
+    # a capture is never earlier than its nominal time, nor a step later
+    nominal = np.arange(1000) / 100.0
+    assert np.all(caps >= nominal - 1e-9) and np.all(caps < nominal + 1 / PHYSICS_HZ)
+
+
+def test_coarse_calls_skip_missed_frames():
+    vicon = Vicon(ViconConfig(rate_hz=100.0, **QUIET), 1, np.random.default_rng(1))
+    run(vicon, 3.0, rate_hz=30.0)
+    assert vicon.frames_captured == 90  # one per call, never a burst of stale frames
+
+
+@pytest.mark.parametrize("latency, jitter", [(0.010, 0.002), (0.020, 0.0), (0.006, 0.001)])
+def test_latency_mean_equals_configured(latency, jitter):
+    cfg = ViconConfig(latency_s=latency, jitter_s=jitter, **QUIET)
+    vicon = Vicon(cfg, 2, np.random.default_rng(7))
+    s = run(vicon, 10.0)
+    delay = s.arrival_times - s.capture_times
+    assert delay.mean() == pytest.approx(latency, abs=max(4 * jitter / np.sqrt(3 * 1000), 1e-12))
+    assert delay.min() >= latency - jitter - 1e-12 and delay.max() <= latency + jitter + 1e-12
+    if jitter > 0:
+        assert delay.std() == pytest.approx(jitter / np.sqrt(3), rel=0.1)
+    # all bodies of a frame arrive together, and frames arrive in capture order
+    assert np.all(np.diff(s.arrival_times) >= 0) and np.all(np.diff(s.capture_times) >= 0)
+
+
+def test_arrived_returns_only_what_has_arrived():
+    cfg = ViconConfig(latency_s=0.020, jitter_s=0.005, **QUIET)
+    vicon = Vicon(cfg, 2, np.random.default_rng(3))
+    p, q = np.zeros((2, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (2, 1))
+    got = []
+    for k in range(480):
+        t = k / PHYSICS_HZ
+        vicon.update(t, p, q)
+        s = vicon.arrived(t)
+        assert np.all(s.arrival_times <= t + 1e-9)
+        got.append(s)
+    first = next(s for s in got if len(s))
+    assert first.arrival_times[0] >= 0.015  # nothing before the minimum latency
+    total = sum(len(s) for s in got) + vicon.in_flight
+    assert total == vicon.samples_published
+
+
+def test_large_jitter_never_reorders_frames():
+    # jitter wider than a frame period: a real bridge's ordered stream queues, never overtakes
+    cfg = ViconConfig(latency_s=0.030, jitter_s=0.030, **QUIET)
+    vicon = Vicon(cfg, 1, np.random.default_rng(5))
+    s = run(vicon, 5.0)
+    assert np.all(np.diff(s.arrival_times) >= 0)
+    assert np.all(np.diff(s.capture_times) > 0)
+    # the queueing shows as extra delay above the configured mean
+    assert (s.arrival_times - s.capture_times).mean() > 0.030
+
+
+def test_noise_std_matches_configuration():
+    rng = np.random.default_rng(11)
+    n = 20
+    p_true = rng.uniform(-2, 2, (n, 3))
+    q_true = random_quaternions(rng, n)
+    cfg = ViconConfig(position_noise_m=0.001, attitude_noise_rad=0.01, **QUIET)
+    vicon = Vicon(cfg, n, np.random.default_rng(12))
+    s = run(vicon, 5.0, rate_hz=100.0, positions=p_true, quaternions=q_true)
+    assert len(s) == 500 * n
+    err = s.positions - p_true[s.vehicle]
+    np.testing.assert_allclose(err.std(axis=0), 0.001, rtol=0.05)
+    np.testing.assert_allclose(err.mean(axis=0), 0.0, atol=5 * 0.001 / np.sqrt(len(s)))
+    np.testing.assert_allclose(np.linalg.norm(s.quaternions, axis=1), 1.0, atol=1e-12)
+    dq = quat_multiply(quat_conj(q_true[s.vehicle]), s.quaternions)  # body-frame error
+    r = rotvec(dq)
+    np.testing.assert_allclose(r.std(axis=0), 0.01, rtol=0.05)
+    np.testing.assert_allclose(r.mean(axis=0), 0.0, atol=5 * 0.01 / np.sqrt(len(s)))
+
+
+def test_small_rotation_is_exact():
+    r = np.array([[0.0, 0.0, 0.0], [0.3, -0.2, 0.1], [1e-10, 0.0, 0.0], [0.0, 0.0, np.pi / 2]])
+    q = small_rotation(r)
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-15)
+    np.testing.assert_allclose(rotvec(q), r, atol=1e-12)
+    np.testing.assert_allclose(q[3], [0, 0, np.sin(np.pi / 4), np.cos(np.pi / 4)], atol=1e-15)
+
+
+def test_dropout_fraction():
+    n, p = 10, 0.05
+    vicon = Vicon(ViconConfig(dropout_probability=p, occlusion_rate_hz=0.0), n,
+                  np.random.default_rng(21))
+    s = run(vicon, 10.0, rate_hz=100.0)
+    missing = 1.0 - len(s) / (1000 * n)
+    sigma = np.sqrt(p * (1 - p) / (1000 * n))
+    assert abs(missing - p) < 4 * sigma
+    # a dropped body publishes nothing: no NaN, no repeat of an old sample
+    assert np.all(np.isfinite(s.positions))
+    for i in range(n):
+        caps = s.capture_times[s.vehicle == i]
+        assert len(np.unique(caps)) == len(caps)
+
+
+def test_whole_frame_loss():
+    vicon = Vicon(ViconConfig(frame_loss_probability=0.1, **QUIET), 5, np.random.default_rng(2))
+    s = run(vicon, 20.0, rate_hz=100.0)
+    frames = len(np.unique(s.capture_times))
+    assert abs(frames / 2000 - 0.9) < 4 * np.sqrt(0.09 / 2000)
+    assert len(s) == 5 * frames  # a frame is lost whole or not at all
+
+
+def missing_runs(caps: np.ndarray, period: float, duration: float) -> np.ndarray:
+    """Lengths in frames of the gaps in one body's capture times on a regular schedule."""
+    k = np.round(caps / period).astype(int)
+    present = np.zeros(int(round(duration / period)), dtype=bool)
+    present[k] = True
+    padded = np.concatenate(([False], ~present, [False]))
+    starts = np.flatnonzero(~padded[:-1] & padded[1:])
+    ends = np.flatnonzero(padded[:-1] & ~padded[1:])
+    return ends - starts
+
+
+def test_occlusion_bursts_rate_and_duration():
+    rate, mean_s, n, duration = 0.5, 0.2, 20, 200.0
+    cfg = ViconConfig(occlusion_rate_hz=rate, occlusion_mean_s=mean_s, dropout_probability=0.0)
+    vicon = Vicon(cfg, n, np.random.default_rng(31))
+    s = run(vicon, duration, rate_hz=100.0)
+    runs = np.concatenate([missing_runs(s.capture_times[s.vehicle == i], 0.01, duration)
+                           for i in range(n)])
+    # alternating renewal process: a burst every 1/rate + mean_s seconds on average
+    expected_bursts = n * duration / (1.0 / rate + mean_s)
+    assert len(runs) == pytest.approx(expected_bursts, rel=0.1)
+    # bursts shorter than a frame may hide no frame; the hidden ones are about mean_s long
+    assert runs.mean() * 0.01 == pytest.approx(mean_s + 0.005, rel=0.15)
+    hidden = 1.0 - len(s) / (n * duration * 100)
+    assert hidden == pytest.approx(rate * mean_s / (1 + rate * mean_s), rel=0.1)
+
+
+def test_blackout_publishes_nothing_for_that_vehicle_only():
+    cfg = ViconConfig(blackouts=(ViconBlackout("cf2", 2.0, 2.5),), **QUIET)
+    vicon = Vicon(cfg, 3, np.random.default_rng(4), names=("cf1", "cf2", "cf3"))
+    s = run(vicon, 4.0)
+    c1 = s.capture_times[s.vehicle == 1]
+    in_window = (c1 >= 2.0) & (c1 < 2.5)
+    assert not in_window.any()
+    assert c1[c1 < 2.0].max() > 1.98 and c1[c1 >= 2.5].min() < 2.52  # recovers at once
+    for other in (0, 2):
+        c = s.capture_times[s.vehicle == other]
+        assert np.count_nonzero((c >= 2.0) & (c < 2.5)) == 50
+
+
+def test_blackout_of_unknown_vehicle_is_an_error():
+    cfg = ViconConfig(blackouts=(ViconBlackout("ghost", 1.0, 2.0),))
+    with pytest.raises(ValueError, match="ghost"):
+        Vicon(cfg, 2, np.random.default_rng(0), names=("a", "b"))
+    with pytest.raises(ValueError, match="vehicle 5"):
+        Vicon(ViconConfig(blackouts=(ViconBlackout(5, 1.0, 2.0),)), 2, np.random.default_rng(0))
+
+
+def test_same_seed_same_samples_different_seed_different_noise():
+    cfg = ViconConfig(occlusion_rate_hz=1.0, dropout_probability=0.02)
+    a = run(Vicon(cfg, 4, np.random.default_rng(99)), 3.0)
+    b = run(Vicon(cfg, 4, np.random.default_rng(99)), 3.0)
+    c = run(Vicon(cfg, 4, np.random.default_rng(100)), 3.0)
+    for f in ("vehicle", "positions", "quaternions", "capture_times", "arrival_times"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+    n = min(len(a), len(c))
+    assert not np.array_equal(a.positions[:n], c.positions[:n])
+
+
+def test_latest_picks_newest_sample_per_body():
+    vicon = Vicon(ViconConfig(**QUIET), 3, np.random.default_rng(0))
+    s = run(vicon, 0.5)
+    last = s.latest(3)
+    np.testing.assert_array_equal(last.vehicle, [0, 1, 2])
+    np.testing.assert_allclose(last.capture_times, s.capture_times.max())
+
+
+def test_wrong_shapes_rejected():
+    vicon = Vicon(ViconConfig(), 2, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="expected positions"):
+        vicon.update(0.0, np.zeros((3, 3)), np.zeros((3, 4)))
+
+
+def test_config_from_toml_table_and_errors():
+    cfg = from_table(ViconConfig, {"rate_hz": 200, "latency_s": 0.01,
+                                   "blackouts": [{"vehicle": "cf1", "start_s": 1, "end_s": 2}]},
+                     "exp.toml", "vicon")
+    assert cfg.rate_hz == 200.0 and cfg.blackouts[0] == ViconBlackout("cf1", 1.0, 2.0)
+    with pytest.raises(ConfigError, match=r"exp.toml: vicon.rate_hz: .*allowed > 0"):
+        from_table(ViconConfig, {"rate_hz": 0}, "exp.toml", "vicon")
+    with pytest.raises(ConfigError, match=r"vicon.latency_ms: unknown key"):
+        from_table(ViconConfig, {"latency_ms": 5}, "exp.toml", "vicon")
+    with pytest.raises(ConfigError, match="jitter_s"):
+        from_table(ViconConfig, {"latency_s": 0.001, "jitter_s": 0.002}, "exp.toml", "vicon")
+    with pytest.raises(ConfigError, match=r"vicon.blackouts\[0\]"):
+        from_table(ViconConfig, {"blackouts": [{"vehicle": 0, "start_s": 2, "end_s": 1}]},
+                   "exp.toml", "vicon")
+
+
+def test_defaults_are_a_real_lab():
+    cfg = ViconConfig()
+    assert cfg.rate_hz == 100.0
+    assert cfg.position_noise_m < 0.001  # sub-millimetre
+    assert 0.001 <= cfg.latency_s <= 0.010  # a few ms
+    assert 2 * cfg.jitter_s <= cfg.period_s  # the ordered stream never queues at defaults
