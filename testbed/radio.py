@@ -1,0 +1,195 @@
+"""Simulated radio link from the ground computer to the vehicles: latency, jitter and packet loss.
+
+Every packet the ground sends (setpoints, commands, forwarded motion-capture poses) goes through a
+:class:`RadioLink`. A packet sent at ``t`` to vehicle ``i`` is either lost or delivered at
+``t + latency_s + u``, ``u`` uniform on ``[-jitter_s, +jitter_s]`` (so the mean latency is exactly
+``latency_s``). Losses come from three causes:
+
+- random loss, independent per packet (``loss_probability``);
+- loss bursts per vehicle (interference, a vehicle behind an obstacle): a Poisson process of
+  ``burst_rate_hz`` with exponentially distributed durations of mean ``burst_mean_s``, during which
+  every packet to that vehicle is lost (a Gilbert-Elliott channel in continuous time);
+- scheduled ``outages`` of one vehicle's link for fault rehearsal (start inclusive, end exclusive).
+
+Order: a real link to one vehicle (one radio address, one serial stream, one UDP socket over a
+single WiFi hop) delivers packets in the order sent, so by default a packet never overtakes an
+earlier one to the same vehicle: its delivery time is ``max(own, previous delivery to that
+vehicle)``. ``reorder = true`` drops that clamp (fault injection: a UDP path that reorders), and
+the jitter then reorders packets sent less than ``2 * jitter_s`` apart.
+
+Defaults: a PX4-class vehicle on WiFi/UDP MAVLink through an onboard computer (as the PX4 motion
+capture guide recommends) or a Crazyradio PA at 2 Mbit/s: a few ms one way, with queueing in the
+radio and the autopilot's MAVLink task; 10 ms +/- 2 ms and 0.5 % random loss are on the
+conservative side of both. Bursts are off by default (a clear channel in a lab).
+
+API::
+
+    radio = RadioLink(RadioConfig(), n_vehicles=4, rng=np.random.default_rng(seed))
+    radio.send(t, vehicle, payload) -> bool        # False when the packet is lost
+    radio.send_many(t, vehicles, payloads) -> (K,) bool
+    for d in radio.deliver(t):                     # pops packets due by t, in delivery order
+        d.vehicle, d.payload, d.sent_time, d.delivery_time
+
+``payload`` is any Python object, passed through untouched (not copied). Randomness only from the
+Generator given (give each link its own, e.g. ``rng.spawn``).
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple, Sequence
+
+import numpy as np
+
+from drones.config import spec
+
+__all__ = ["RadioConfig", "RadioOutage", "RadioLink", "Delivery"]
+
+log = logging.getLogger(__name__)
+
+_EPS_T = 1e-9  # s
+
+
+@dataclass(frozen=True)
+class RadioOutage:
+    """The link to one vehicle is down for ``start_s <= t < end_s`` (fault rehearsal).
+
+    ``vehicle`` is an index, or a name when the :class:`RadioLink` is given names.
+    """
+
+    vehicle: int | str
+    start_s: float = field(metadata=spec(ge=0.0, unit="s"))
+    end_s: float = field(metadata=spec(ge=0.0, unit="s"))
+
+    def __post_init__(self) -> None:
+        if not self.end_s > self.start_s:
+            raise ValueError(f"outage end_s ({self.end_s}) must be after start_s ({self.start_s})")
+        if isinstance(self.vehicle, int) and self.vehicle < 0:
+            raise ValueError(f"outage vehicle index must be >= 0, got {self.vehicle}")
+
+
+@dataclass(frozen=True)
+class RadioConfig:
+    """Ground-to-vehicle link parameters (see the module docstring)."""
+
+    latency_s: float = field(default=0.010, metadata=spec(ge=0.0, le=5.0, unit="s",
+                             doc="mean one-way latency"))
+    jitter_s: float = field(default=0.002, metadata=spec(ge=0.0, le=5.0, unit="s",
+                            doc="half-width of the uniform latency jitter, per packet"))
+    loss_probability: float = field(default=0.005, metadata=spec(ge=0.0, le=1.0,
+                                    doc="chance a packet is lost"))
+    burst_rate_hz: float = field(default=0.0, metadata=spec(ge=0.0, le=100.0, unit="Hz",
+                                 doc="loss bursts per vehicle per second"))
+    burst_mean_s: float = field(default=0.2, metadata=spec(gt=0.0, le=60.0, unit="s",
+                                doc="mean duration of a loss burst"))
+    reorder: bool = field(default=False, metadata=spec(
+        doc="let jitter reorder packets to one vehicle (fault injection)"))
+    outages: tuple[RadioOutage, ...] = field(default=(), metadata=spec())
+
+    def __post_init__(self) -> None:
+        if self.jitter_s > self.latency_s:
+            raise ValueError(
+                f"jitter_s ({self.jitter_s} s) must not exceed latency_s ({self.latency_s} s): "
+                "a packet cannot arrive before it was sent"
+            )
+
+
+class Delivery(NamedTuple):
+    """A packet delivered to ``vehicle``: its payload, send time and delivery time, s."""
+
+    vehicle: int
+    payload: Any
+    sent_time: float
+    delivery_time: float
+
+
+class RadioLink:
+    """Packets from the ground to ``n_vehicles`` vehicles (see the module docstring)."""
+
+    def __init__(self, config: RadioConfig, n_vehicles: int, rng: np.random.Generator,
+                 names: Sequence[str] | None = None) -> None:
+        if n_vehicles < 1:
+            raise ValueError(f"n_vehicles must be >= 1, got {n_vehicles}")
+        if names is not None and len(names) != n_vehicles:
+            raise ValueError(f"{len(names)} names given for {n_vehicles} vehicles")
+        self.config = config
+        self.n_vehicles = int(n_vehicles)
+        self.names = tuple(names) if names is not None else None
+        self._rng = rng
+        self._heap: list[tuple[float, int, Delivery]] = []
+        self._seq = itertools.count()
+        self._last_delivery = np.full(self.n_vehicles, -math.inf)
+        self._outages = [self._resolve(o) for o in config.outages]
+        self._burst_start = np.full(self.n_vehicles, math.inf)
+        self._burst_end = np.full(self.n_vehicles, math.inf)
+        if config.burst_rate_hz > 0.0:
+            self._burst_start = rng.exponential(1.0 / config.burst_rate_hz, self.n_vehicles)
+            self._burst_end = self._burst_start + rng.exponential(config.burst_mean_s,
+                                                                  self.n_vehicles)
+        self.sent = np.zeros(self.n_vehicles, dtype=np.int64)
+        self.lost = np.zeros(self.n_vehicles, dtype=np.int64)
+
+    def _resolve(self, o: RadioOutage) -> tuple[int, float, float]:
+        if isinstance(o.vehicle, str):
+            if self.names is None or o.vehicle not in self.names:
+                raise ValueError(f"outage of unknown vehicle {o.vehicle!r}; known: {self.names}")
+            return self.names.index(o.vehicle), o.start_s, o.end_s
+        if not 0 <= o.vehicle < self.n_vehicles:
+            raise ValueError(f"outage of vehicle {o.vehicle}, but there are "
+                             f"{self.n_vehicles} vehicles")
+        return o.vehicle, o.start_s, o.end_s
+
+    def link_down(self, t: float, vehicle: int) -> bool:
+        """True when vehicle ``vehicle``'s link is in a loss burst or an outage at ``t``."""
+        if self.config.burst_rate_hz > 0.0:
+            while self._burst_end[vehicle] <= t:
+                self._burst_start[vehicle] = self._burst_end[vehicle] + self._rng.exponential(
+                    1.0 / self.config.burst_rate_hz)
+                self._burst_end[vehicle] = self._burst_start[vehicle] + self._rng.exponential(
+                    self.config.burst_mean_s)
+            if self._burst_start[vehicle] <= t < self._burst_end[vehicle]:
+                return True
+        return any(v == vehicle and s <= t < e for v, s, e in self._outages)
+
+    def send(self, t: float, vehicle: int, payload: Any) -> bool:
+        """Send ``payload`` to vehicle ``vehicle`` at ``t`` s; False if the packet is lost."""
+        if not 0 <= vehicle < self.n_vehicles:
+            raise IndexError(f"vehicle {vehicle} out of range 0..{self.n_vehicles - 1}")
+        cfg = self.config
+        self.sent[vehicle] += 1
+        # fixed draw order per packet, lost or not
+        lost = self._rng.random() < cfg.loss_probability
+        jitter = self._rng.uniform(-cfg.jitter_s, cfg.jitter_s) if cfg.jitter_s > 0.0 else 0.0
+        if lost or self.link_down(t, vehicle):
+            self.lost[vehicle] += 1
+            return False
+        when = t + cfg.latency_s + jitter
+        if not cfg.reorder:
+            when = max(when, self._last_delivery[vehicle])
+            self._last_delivery[vehicle] = when
+        d = Delivery(int(vehicle), payload, float(t), float(when))
+        heapq.heappush(self._heap, (when, next(self._seq), d))
+        return True
+
+    def send_many(self, t: float, vehicles: Sequence[int] | np.ndarray,
+                  payloads: Sequence[Any]) -> np.ndarray:
+        """Send ``payloads[k]`` to ``vehicles[k]`` at ``t``, in that order; (K,) bool sent."""
+        if len(vehicles) != len(payloads):
+            raise ValueError(f"{len(vehicles)} vehicles for {len(payloads)} payloads")
+        return np.array([self.send(t, int(v), p) for v, p in zip(vehicles, payloads)], dtype=bool)
+
+    def deliver(self, t: float) -> list[Delivery]:
+        """Pop every packet due by ``t`` s, in delivery order (ties in send order)."""
+        out = []
+        while self._heap and self._heap[0][0] <= t + _EPS_T:
+            out.append(heapq.heappop(self._heap)[2])
+        return out
+
+    @property
+    def in_flight(self) -> int:
+        """Packets sent and not yet delivered."""
+        return len(self._heap)

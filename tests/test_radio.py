@@ -1,0 +1,132 @@
+"""Simulated radio link: latency, jitter, loss, loss bursts, outages, ordering, determinism."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from drones.config import ConfigError, from_table
+from testbed.radio import RadioConfig, RadioLink, RadioOutage
+
+CLEAN = dict(loss_probability=0.0)
+
+
+def stream(link: RadioLink, duration: float, rate_hz: float, n: int):
+    """Send a numbered packet to each of ``n`` vehicles at ``rate_hz``; deliver as time goes."""
+    got = []
+    steps = int(round(duration * rate_hz))
+    for k in range(steps):
+        t = k / rate_hz
+        for i in range(n):
+            link.send(t, i, (i, k))
+        for d in link.deliver(t):
+            assert d.delivery_time <= t + 1e-9
+            got.append(d)
+    got.extend(link.deliver(duration + 100.0))
+    return got
+
+
+@pytest.mark.parametrize("latency, jitter", [(0.010, 0.002), (0.050, 0.0), (0.020, 0.010)])
+def test_latency_mean_equals_configured(latency, jitter):
+    link = RadioLink(RadioConfig(latency_s=latency, jitter_s=jitter, **CLEAN), 2,
+                     np.random.default_rng(1))
+    got = stream(link, 20.0, 50.0, 2)
+    assert len(got) == 2000
+    delay = np.array([d.delivery_time - d.sent_time for d in got])
+    assert delay.mean() == pytest.approx(latency, abs=max(4 * jitter / np.sqrt(3 * 2000), 1e-12))
+    assert delay.min() >= latency - jitter - 1e-12 and delay.max() <= latency + jitter + 1e-12
+
+
+def test_in_order_per_vehicle_by_default_and_reordered_when_configured():
+    # packets 2 ms apart with +/- 10 ms jitter: order is kept only by the link's FIFO rule
+    for reorder in (False, True):
+        cfg = RadioConfig(latency_s=0.020, jitter_s=0.010, reorder=reorder, **CLEAN)
+        link = RadioLink(cfg, 3, np.random.default_rng(2))
+        got = stream(link, 2.0, 500.0, 3)
+        inversions = 0
+        for i in range(3):
+            seq = [d.payload[1] for d in got if d.vehicle == i]
+            assert sorted(seq) == list(range(1000))  # nothing lost, nothing duplicated
+            inversions += int(np.count_nonzero(np.diff(seq) < 0))
+        if reorder:
+            assert inversions > 100
+        else:
+            assert inversions == 0
+        assert np.all(np.diff([d.delivery_time for d in got]) >= 0)
+
+
+def test_loss_fraction():
+    p = 0.05
+    link = RadioLink(RadioConfig(loss_probability=p), 4, np.random.default_rng(3))
+    got = stream(link, 50.0, 50.0, 4)
+    sent = 4 * 2500
+    assert link.sent.sum() == sent and link.lost.sum() == sent - len(got)
+    assert abs((sent - len(got)) / sent - p) < 4 * np.sqrt(p * (1 - p) / sent)
+
+
+def test_loss_bursts():
+    rate, mean_s = 0.5, 0.4
+    cfg = RadioConfig(burst_rate_hz=rate, burst_mean_s=mean_s, **CLEAN)
+    link = RadioLink(cfg, 10, np.random.default_rng(4))
+    got = stream(link, 200.0, 50.0, 10)
+    lost = 1.0 - len(got) / (10 * 200 * 50)
+    assert lost == pytest.approx(rate * mean_s / (1 + rate * mean_s), rel=0.1)
+    # the losses come in runs (bursts), not scattered: mean run about mean_s * 50 packets
+    runs = []
+    for i in range(10):
+        k = np.zeros(10000, dtype=bool)
+        k[[d.payload[1] for d in got if d.vehicle == i]] = True
+        padded = np.concatenate(([False], ~k, [False]))
+        runs.append(np.flatnonzero(padded[:-1] & ~padded[1:]) -
+                    np.flatnonzero(~padded[:-1] & padded[1:]))
+    runs = np.concatenate(runs)
+    assert runs.mean() / 50.0 == pytest.approx(mean_s + 0.01, rel=0.15)
+
+
+def test_outage_cuts_one_vehicle_only():
+    cfg = RadioConfig(outages=(RadioOutage("b", 1.0, 1.5),), **CLEAN)
+    link = RadioLink(cfg, 2, np.random.default_rng(5), names=("a", "b"))
+    got = stream(link, 3.0, 100.0, 2)
+    sent_b = np.array([d.sent_time for d in got if d.vehicle == 1])
+    assert not np.any((sent_b >= 1.0 - 1e-9) & (sent_b < 1.5 - 1e-9))
+    assert np.count_nonzero(sent_b >= 1.5 - 1e-9) == 150  # back at once
+    assert len([d for d in got if d.vehicle == 0]) == 300
+
+
+def test_same_seed_same_link_different_seed_different():
+    cfg = RadioConfig(loss_probability=0.1, burst_rate_hz=1.0)
+    runs = [stream(RadioLink(cfg, 3, np.random.default_rng(s)), 5.0, 50.0, 3)
+            for s in (8, 8, 9)]
+    assert runs[0] == runs[1]
+    assert runs[0] != runs[2]
+
+
+def test_payload_passes_through_untouched():
+    link = RadioLink(RadioConfig(**CLEAN), 1, np.random.default_rng(0))
+    payload = {"position": np.array([1.0, 2.0, 3.0])}
+    assert link.send(0.0, 0, payload)
+    assert link.deliver(0.005) == [] and link.in_flight == 1
+    (d,) = link.deliver(1.0)
+    assert d.payload is payload and d.sent_time == 0.0
+
+
+def test_send_many_and_bad_vehicle():
+    link = RadioLink(RadioConfig(**CLEAN), 3, np.random.default_rng(0))
+    ok = link.send_many(0.0, [2, 0, 1], ["c", "a", "b"])
+    assert ok.all()
+    got = link.deliver(1.0)
+    assert sorted((d.vehicle, d.payload) for d in got) == [(0, "a"), (1, "b"), (2, "c")]
+    with pytest.raises(IndexError):
+        link.send(0.0, 3, "x")
+
+
+def test_config_errors():
+    with pytest.raises(ConfigError, match=r"radio.loss_probability: 1.5 is out of range"):
+        from_table(RadioConfig, {"loss_probability": 1.5}, "exp.toml", "radio")
+    with pytest.raises(ConfigError, match="jitter_s"):
+        from_table(RadioConfig, {"latency_s": 0.001, "jitter_s": 0.01}, "exp.toml", "radio")
+    cfg = from_table(RadioConfig, {"reorder": True, "outages": [{"vehicle": 1, "start_s": 0,
+                                                                 "end_s": 1}]}, "e.toml", "radio")
+    assert cfg.reorder and cfg.outages == (RadioOutage(1, 0.0, 1.0),)
+    with pytest.raises(ValueError, match="vehicle 4"):
+        RadioLink(cfg.__class__(outages=(RadioOutage(4, 0.0, 1.0),)), 2, np.random.default_rng(0))
