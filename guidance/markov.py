@@ -1,0 +1,166 @@
+"""The inhomogeneous Markov chain of PSG: eq. (1), (3), (4) and the draw of Method 1 lines 9-10.
+
+Everything is a probability row vector over ``n`` bins. ``alpha`` depends on the agent's own bin
+``p`` (eq. 4), so an agent in bin ``p`` samples from row ``p`` of the matrix built with its own
+``alpha``; :func:`alpha_weights` applied to the whole (n, n) distance matrix gives every bin's
+alpha at once (row ``p`` = the alpha of an agent in bin ``p``), and :func:`draw_next_bins` samples
+every agent's next bin in one vectorised pass from those rows.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "hellinger_distance",
+    "alpha_weights",
+    "markov_matrix",
+    "transition_kernel",
+    "draw_next_bins",
+    "draw_from",
+]
+
+_TOL = 1e-9
+
+
+def _check_distribution(name: str, v: np.ndarray) -> None:
+    if np.any(~np.isfinite(v)) or np.any(v < -_TOL):
+        raise ValueError(f"{name} must be finite and non-negative")
+    sums = np.sum(v, axis=-1)
+    if np.any(np.abs(sums - 1.0) > 1e-6):
+        raise ValueError(f"{name} must sum to 1 (got sums in [{np.min(sums)!r}, {np.max(sums)!r}])")
+
+
+def hellinger_distance(pi: np.ndarray, f: np.ndarray) -> float | np.ndarray:
+    """Hellinger distance of eq. (1), ``(1/sqrt 2) ||sqrt(pi) - sqrt(f)||_2`` in [0, 1].
+
+    ``pi`` (n,) and ``f`` (..., n) are probability vectors; leading axes of ``f`` broadcast
+    (e.g. one estimate per agent, (N, n) -> (N,)). A float for a single ``f``.
+    """
+    pi = np.asarray(pi, dtype=float)
+    f = np.asarray(f, dtype=float)
+    _check_distribution("pi", pi)
+    _check_distribution("f", f)
+    d = np.sqrt(np.clip(pi, 0.0, None)) - np.sqrt(np.clip(f, 0.0, None))
+    h = np.clip(np.sqrt(0.5 * np.sum(d * d, axis=-1)), 0.0, 1.0)
+    return float(h) if np.ndim(h) == 0 else h
+
+
+def alpha_weights(distances: np.ndarray) -> np.ndarray:
+    """Distance-aware weights of eq. (4): ``1 - d[q] / (max_s d[s] + 1)``.
+
+    ``distances`` (..., n) are the distances from the agent's bin ``p`` to every bin, in bin
+    steps (see :meth:`guidance.bins.BinGrid.step_distances`). Given the full (n, n) matrix, row
+    ``p`` of the result is the alpha of an agent in bin ``p``. Every weight is in (0, 1], and 1
+    at distance 0.
+    """
+    d = np.asarray(distances, dtype=float)
+    if np.any(~np.isfinite(d)) or np.any(d < 0.0):
+        raise ValueError("distances must be finite and non-negative")
+    return 1.0 - d / (np.max(d, axis=-1, keepdims=True) + 1.0)
+
+
+def markov_matrix(pi: np.ndarray, xi: float, alpha: np.ndarray) -> np.ndarray:
+    """The full row-stochastic Markov matrix of eq. (3), (n, n)::
+
+        M = (xi / (pi . alpha)) diag(alpha) 1 pi diag(alpha) + I - xi diag(alpha)
+
+    ``pi`` (n,) the desired formation, ``xi`` in [0, 1] the tuning parameter (eq. 1), ``alpha``
+    (n,) with entries in [0, 1] and ``pi . alpha > 0``. ``pi`` is stationary: ``pi M = pi``.
+    """
+    pi = np.asarray(pi, dtype=float)
+    alpha = np.asarray(alpha, dtype=float)
+    _check_distribution("pi", pi)
+    if alpha.shape != pi.shape:
+        raise ValueError(f"alpha has shape {alpha.shape}, pi has {pi.shape}")
+    if np.any(alpha < 0.0) or np.any(alpha > 1.0):
+        raise ValueError("alpha entries must be in [0, 1]")
+    if not 0.0 <= float(xi) <= 1.0:
+        raise ValueError(f"xi must be in [0, 1], got {xi!r}")
+    pa = float(pi @ alpha)
+    if pa <= 0.0:
+        raise ValueError("pi . alpha must be > 0")
+    xi = float(xi)
+    m = (xi / pa) * np.outer(alpha, pi * alpha)
+    m[np.diag_indices_from(m)] += 1.0 - xi * alpha
+    return m
+
+
+def transition_kernel(pi: np.ndarray, alpha_matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-bin pieces of eq. (3) for sampling: ``(cdf (n, n), a_self (n,))``.
+
+    For an agent in bin ``p`` with its own alpha ``A[p]`` (``alpha_matrix`` row ``p``), row ``p``
+    of its matrix is ``xi * A[p,p] * K[p] + (1 - xi * A[p,p]) * e_p`` with
+    ``K[p, q] = pi[q] A[p, q] / (pi . A[p])``. Returns the cumulative sums of ``K`` along each row
+    (the last entry of every row exactly 1) and ``A[p, p]``.
+    """
+    pi = np.asarray(pi, dtype=float)
+    a = np.asarray(alpha_matrix, dtype=float)
+    _check_distribution("pi", pi)
+    if a.shape != (pi.size, pi.size):
+        raise ValueError(f"alpha_matrix must be ({pi.size}, {pi.size}), got {a.shape}")
+    weighted = a * pi[None, :]
+    norm = weighted.sum(axis=1)
+    if np.any(norm <= 0.0):
+        raise ValueError("pi . alpha must be > 0 for every bin")
+    cdf = np.cumsum(weighted, axis=1)
+    cdf /= cdf[:, -1:]
+    # Entries past the last bin of positive probability are exactly 1, so an inverse-CDF search
+    # with u < 1 never lands on a bin of zero probability.
+    return cdf, np.diagonal(a).copy()
+
+
+def _search_rows(cdf: np.ndarray, rows: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """First index ``s`` with ``cdf[rows, s] > u`` for each (row, u): one searchsorted over the
+    flattened rows, each shifted by 2 * row so that the rows are globally sorted."""
+    n = cdf.shape[1]
+    shifted = (cdf + 2.0 * np.arange(cdf.shape[0])[:, None]).ravel()
+    flat = np.searchsorted(shifted, u + 2.0 * rows, side="right")
+    return np.minimum(flat - rows * n, n - 1)
+
+
+def draw_next_bins(
+    current_bins: np.ndarray,
+    xi: np.ndarray | float,
+    kernel: tuple[np.ndarray, np.ndarray],
+    z: np.ndarray,
+) -> np.ndarray:
+    """Method 1 lines 9-10 for all agents at once: target bin by the inverse CDF of row ``p``.
+
+    ``current_bins`` (N,) bins in 0..n-1, ``xi`` (N,) or scalar in [0, 1], ``kernel`` from
+    :func:`transition_kernel`, ``z`` (N,) uniform numbers in [0, 1). Agent j gets the ``s`` with
+    ``sum_{q<s} M[p,q] <= z_j < sum_{q<=s} M[p,q]``, M being eq. (3) with the alpha of bin ``p``.
+    """
+    cdf, a_self = kernel
+    p = np.asarray(current_bins)
+    z = np.asarray(z, dtype=float)
+    n = cdf.shape[0]
+    if p.shape != z.shape or p.ndim != 1:
+        raise ValueError(f"current_bins {p.shape} and z {z.shape} must be the same (N,) shape")
+    if np.any((p < 0) | (p >= n)):
+        raise ValueError(f"current bins must be in 0..{n - 1}")
+    xi = np.broadcast_to(np.asarray(xi, dtype=float), p.shape)
+    a = xi * a_self[p]                      # probability mass spread over K[p]
+    stay = 1.0 - a                          # extra mass on the own bin
+    below = a * np.where(p > 0, cdf[p, np.maximum(p - 1, 0)], 0.0)   # CDF just before bin p
+    upto = a * cdf[p, p] + stay             # CDF at bin p
+    safe_a = np.where(a > 0.0, a, 1.0)
+    u = np.where(z < below, z / safe_a, (z - stay) / safe_a)
+    u = np.clip(u, 0.0, np.nextafter(1.0, 0.0))
+    s = _search_rows(cdf, p, u)
+    return np.where((a <= 0.0) | ((z >= below) & (z < upto)), p, s)
+
+
+def draw_from(pi: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Inverse-CDF draw of a bin from the single distribution ``pi`` for each uniform ``z`` (N,).
+
+    This is the homogeneous chain (every row of M equal to ``pi``), and eq. (3) with ``xi = 1``,
+    ``alpha = 1``.
+    """
+    pi = np.asarray(pi, dtype=float)
+    _check_distribution("pi", pi)
+    cdf = np.cumsum(pi)
+    cdf /= cdf[-1]
+    cdf[np.flatnonzero(pi > 0.0)[-1]:] = 1.0
+    u = np.clip(np.asarray(z, dtype=float), 0.0, np.nextafter(1.0, 0.0))
+    return np.minimum(np.searchsorted(cdf, u, side="right"), pi.size - 1)
