@@ -28,6 +28,7 @@ __all__ = ["neighbour_pairs", "metropolis_weights", "ConsensusResult", "consensu
            "exact_distribution"]
 
 _CHUNK_ELEMENTS = 2_000_000
+_DENSE_MAX_AGENTS = 3000      # up to here one round is a dense (N, N) product; above, per pair
 
 
 def exact_distribution(bins: np.ndarray, n_bins: int) -> np.ndarray:
@@ -122,14 +123,19 @@ def consensus_estimate(
     state[:, n_bins] = inside
     i, j = neighbour_pairs(positions, radius)
     w, w_self = metropolis_weights(n, i, j)
-    if i.size:
-        starts = np.flatnonzero(np.r_[True, i[1:] != i[:-1]])
+    if n <= _DENSE_MAX_AGENTS:
+        weights = np.diag(w_self)
+        weights[i, j] = w
+        for _ in range(int(rounds)):
+            state = weights @ state
+    else:
+        starts = np.flatnonzero(np.r_[True, i[1:] != i[:-1]]) if i.size else i
         owners = i[starts]
-    for _ in range(int(rounds)):
-        new = w_self[:, None] * state
-        if i.size:
-            new[owners] += np.add.reduceat(w[:, None] * state[j], starts, axis=0)
-        state = new
+        for _ in range(int(rounds)):
+            new = w_self[:, None] * state
+            if i.size:
+                new[owners] += np.add.reduceat(w[:, None] * state[j], starts, axis=0)
+            state = new
     flag = state[:, n_bins:]
     estimates = np.divide(state[:, :n_bins], flag, out=np.zeros((n, n_bins)), where=flag > 0.0)
     exact = exact_distribution(b, n_bins)
