@@ -1,0 +1,271 @@
+"""Off-screen frames from fixed room cameras, with segmentation masks and the simulated time.
+
+A :class:`Camera` looks at any PyBullet physics client (the world passes its client id) from a
+fixed pose, like the lab's own room camera, and renders headless:
+
+- ``renderer = "tiny"`` (default): PyBullet's CPU TinyRenderer (``ER_TINY_RENDERER``), always
+  available, deterministic. About 55-100 ms for 640x480 on this machine.
+- ``renderer = "egl"``: the EGL plugin (``eglRenderer``, Mesa's software GL here), faster above
+  720p. It only sees bodies created *after* the plugin was loaded, so call :func:`load_egl` on the
+  client right after connecting, before building the world. It also crashes the process (a
+  segfault, not an exception) on a ``GEOM_PLANE`` shape: use a thin box for the floor. The camera
+  therefore falls back to TinyRenderer, with one warning, when EGL was not loaded on the client
+  first or when a plane shape is present. :attr:`Camera.renderer_used` says which one rendered.
+
+``shadow`` is passed explicitly on every call (PyBullet keeps the last value otherwise).
+The segmentation mask holds each pixel's body unique id (``-1`` for background).
+
+API::
+
+    cam = Camera(client_id, CameraConfig(position=(-4, -4, 3), target=(0, 0, 1)), name="room")
+    frame = cam.capture(t)          # Frame: time s, rgb (H,W,3) uint8, segmentation (H,W) int32
+    frame = cam.capture_if_due(t)   # a Frame at config.rate_hz of simulated time, else None
+    frame.mask(body_ids)            # (H,W) bool: pixels of those bodies
+    frame.depth_m()                 # (H,W) float distance along the view axis, m
+    cam.project(points (N,3)) -> (pixels (N,2) float [column, row], in_view (N,) bool)
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Iterable, Literal
+
+import numpy as np
+import pybullet as p
+
+from drones.config import spec
+
+__all__ = ["CameraConfig", "Camera", "Frame", "load_egl", "egl_loaded"]
+
+log = logging.getLogger(__name__)
+
+_EGL_PLUGINS: dict[int, int] = {}  # physics client id -> EGL plugin id
+
+
+def load_egl(client_id: int) -> bool:
+    """Load the EGL renderer plugin on ``client_id``; True if it loaded.
+
+    Call it right after ``p.connect``: bodies created before it are invisible to EGL. Loading it
+    twice on one client is a no-op.
+    """
+    if client_id in _EGL_PLUGINS:
+        return True
+    spec_ = importlib.util.find_spec("eglRenderer")
+    if spec_ is None or spec_.origin is None:
+        log.warning("EGL renderer plugin not installed; TinyRenderer only")
+        return False
+    try:
+        plugin = p.loadPlugin(spec_.origin, "_eglRendererPlugin", physicsClientId=client_id)
+    except p.error as exc:  # pragma: no cover - depends on the machine's GL
+        log.warning("EGL renderer plugin failed to load: %s", exc)
+        return False
+    if plugin < 0:
+        log.warning("EGL renderer plugin failed to load on client %d", client_id)
+        return False
+    _EGL_PLUGINS[client_id] = plugin
+    return True
+
+
+def egl_loaded(client_id: int) -> bool:
+    """True when :func:`load_egl` loaded the plugin on ``client_id`` (and it is connected)."""
+    if client_id in _EGL_PLUGINS and not p.isConnected(physicsClientId=client_id):
+        del _EGL_PLUGINS[client_id]  # a client id can be reused after a disconnect
+    return client_id in _EGL_PLUGINS
+
+
+Vec3 = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """A fixed room camera: pose, optics, resolution, renderer and frame rate."""
+
+    position: Vec3 = field(default=(-4.5, -4.5, 3.5), metadata=spec(unit="m",
+                           doc="camera centre, world frame"))
+    target: Vec3 = field(default=(0.0, 0.0, 1.0), metadata=spec(unit="m",
+                         doc="point looked at, world frame"))
+    up: Vec3 = field(default=(0.0, 0.0, 1.0), metadata=spec(doc="world direction shown up"))
+    fov_deg: float = field(default=60.0, metadata=spec(gt=1.0, lt=179.0, unit="deg",
+                           doc="vertical field of view"))
+    width: int = field(default=1280, metadata=spec(ge=16, le=4096, unit="px"))
+    height: int = field(default=720, metadata=spec(ge=16, le=4096, unit="px"))
+    near_m: float = field(default=0.05, metadata=spec(gt=0.0, unit="m"))
+    far_m: float = field(default=50.0, metadata=spec(gt=0.0, unit="m"))
+    shadow: bool = field(default=False, metadata=spec(doc="cast shadows (about 3x slower)"))
+    light_direction: Vec3 = field(default=(0.4, 0.6, 1.0), metadata=spec(
+        doc="direction towards the light, world frame"))
+    renderer: Literal["tiny", "egl"] = "tiny"
+    rate_hz: float = field(default=10.0, metadata=spec(ge=0.0, le=1000.0, unit="Hz",
+                           doc="frames per simulated second for capture_if_due (0: never)"))
+
+    def __post_init__(self) -> None:
+        forward = np.subtract(self.target, self.position)
+        if np.linalg.norm(forward) < 1e-6:
+            raise ValueError("camera target must differ from its position")
+        if np.linalg.norm(self.up) < 1e-9:
+            raise ValueError("camera up must be a non-zero vector")
+        cross = np.cross(forward / np.linalg.norm(forward), np.asarray(self.up) /
+                         np.linalg.norm(self.up))
+        if np.linalg.norm(cross) < 1e-6:
+            raise ValueError("camera up must not be parallel to the viewing direction")
+        if not self.far_m > self.near_m:
+            raise ValueError(f"far_m ({self.far_m}) must exceed near_m ({self.near_m})")
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One rendered frame: simulated ``time`` s, ``rgb`` (H,W,3) uint8, ``segmentation`` (H,W)
+    int32 body unique ids (-1 background), the raw OpenGL depth buffer (H,W) float32 in [0, 1],
+    and the camera's name, near and far planes."""
+
+    time: float
+    rgb: np.ndarray
+    segmentation: np.ndarray
+    depth_buffer: np.ndarray
+    camera: str
+    near_m: float
+    far_m: float
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(height, width) in pixels."""
+        return self.rgb.shape[:2]
+
+    def mask(self, body_ids: int | Iterable[int]) -> np.ndarray:
+        """(H,W) bool: the pixels showing any of ``body_ids``."""
+        if isinstance(body_ids, (int, np.integer)):
+            return self.segmentation == body_ids
+        return np.isin(self.segmentation, np.asarray(list(body_ids), dtype=np.int64))
+
+    def depth_m(self) -> np.ndarray:
+        """(H,W) distance along the viewing axis, m (``far_m`` for background)."""
+        n, f = self.near_m, self.far_m
+        return (f * n / (f - (f - n) * self.depth_buffer.astype(float)))
+
+
+def _look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
+    f = target - eye
+    f = f / np.linalg.norm(f)
+    s = np.cross(f, up)
+    s = s / np.linalg.norm(s)
+    u = np.cross(s, f)
+    m = np.eye(4)
+    m[0, :3], m[1, :3], m[2, :3] = s, u, -f
+    m[:3, 3] = -m[:3, :3] @ eye
+    return m
+
+
+def _perspective(fov_deg: float, aspect: float, near: float, far: float) -> np.ndarray:
+    f = 1.0 / math.tan(math.radians(fov_deg) / 2.0)
+    m = np.zeros((4, 4))
+    m[0, 0] = f / aspect
+    m[1, 1] = f
+    m[2, 2] = (far + near) / (near - far)
+    m[2, 3] = 2.0 * far * near / (near - far)
+    m[3, 2] = -1.0
+    return m
+
+
+class Camera:
+    """A fixed off-screen camera on PyBullet client ``client_id`` (see the module docstring)."""
+
+    def __init__(self, client_id: int, config: CameraConfig | None = None,
+                 name: str = "room") -> None:
+        if not p.isConnected(physicsClientId=client_id):
+            raise ValueError(f"PyBullet client {client_id} is not connected")
+        self.client_id = client_id
+        self.config = config or CameraConfig()
+        self.name = name
+        c = self.config
+        self.view = _look_at(np.asarray(c.position, float), np.asarray(c.target, float),
+                             np.asarray(c.up, float))
+        self.projection = _perspective(c.fov_deg, c.width / c.height, c.near_m, c.far_m)
+        # PyBullet takes OpenGL matrices flattened column-major
+        self._view_gl = self.view.T.ravel().tolist()
+        self._proj_gl = self.projection.T.ravel().tolist()
+        self._next_frame = 0  # index of the next frame of capture_if_due, at k / rate_hz
+        self._checked_bodies = -1
+        self._egl_ok = False
+        self.renderer_used = "tiny"
+        self.frames = 0
+
+    def _renderer(self) -> int:
+        if self.config.renderer != "egl":
+            return p.ER_TINY_RENDERER
+        n = p.getNumBodies(physicsClientId=self.client_id)
+        if n != self._checked_bodies:
+            self._checked_bodies = n
+            ok = egl_loaded(self.client_id)
+            if not ok:
+                log.warning("camera %s: EGL not loaded on client %d before the world was built; "
+                            "using TinyRenderer", self.name, self.client_id)
+            elif self._has_plane():
+                ok = False
+                log.warning("camera %s: a GEOM_PLANE shape crashes the EGL renderer; "
+                            "using TinyRenderer", self.name)
+            self._egl_ok = ok
+        return p.ER_BULLET_HARDWARE_OPENGL if self._egl_ok else p.ER_TINY_RENDERER
+
+    def _has_plane(self) -> bool:
+        cid = self.client_id
+        for i in range(p.getNumBodies(physicsClientId=cid)):
+            body = p.getBodyUniqueId(i, physicsClientId=cid)
+            for shape in p.getVisualShapeData(body, physicsClientId=cid):
+                if shape[2] == p.GEOM_PLANE:
+                    return True
+            for link in range(-1, p.getNumJoints(body, physicsClientId=cid)):
+                for shape in p.getCollisionShapeData(body, link, physicsClientId=cid):
+                    if shape[2] == p.GEOM_PLANE:
+                        return True
+        return False
+
+    def capture(self, t: float) -> Frame:
+        """Render a frame now, stamped with simulated time ``t`` s."""
+        c = self.config
+        renderer = self._renderer()
+        self.renderer_used = "egl" if renderer == p.ER_BULLET_HARDWARE_OPENGL else "tiny"
+        _, _, rgba, depth, seg = p.getCameraImage(
+            c.width, c.height, viewMatrix=self._view_gl, projectionMatrix=self._proj_gl,
+            shadow=int(c.shadow), lightDirection=list(c.light_direction), renderer=renderer,
+            physicsClientId=self.client_id,
+        )
+        rgba = np.asarray(rgba, dtype=np.uint8).reshape(c.height, c.width, 4)
+        self.frames += 1
+        return Frame(
+            time=float(t),
+            rgb=np.ascontiguousarray(rgba[:, :, :3]),
+            segmentation=np.asarray(seg, dtype=np.int32).reshape(c.height, c.width),
+            depth_buffer=np.asarray(depth, dtype=np.float32).reshape(c.height, c.width),
+            camera=self.name, near_m=c.near_m, far_m=c.far_m,
+        )
+
+    def due(self, t: float) -> bool:
+        """True when :meth:`capture_if_due` at ``t`` would render."""
+        rate = self.config.rate_hz
+        return rate > 0.0 and t + 1e-9 >= self._next_frame / rate
+
+    def capture_if_due(self, t: float) -> Frame | None:
+        """A frame when one is due at ``config.rate_hz`` of simulated time, else None."""
+        if not self.due(t):
+            return None
+        self._next_frame = int(math.floor((t + 1e-9) * self.config.rate_hz)) + 1
+        return self.capture(t)
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel coordinates of world points (N,3) m: ``(N,2)`` [column, row] (row 0 at the
+        top, pixel ``(c, r)`` covers ``[c, c+1) x [r, r+1)``) and ``(N,)`` True where the point
+        is in front of the camera and inside the image."""
+        pts = np.atleast_2d(np.asarray(points, dtype=float))
+        homo = np.concatenate((pts, np.ones((len(pts), 1))), axis=1)
+        clip = homo @ (self.projection @ self.view).T
+        w = clip[:, 3]
+        safe = np.where(np.abs(w) > 1e-12, w, 1e-12)
+        ndc = clip[:, :3] / safe[:, None]
+        col = (ndc[:, 0] + 1.0) * 0.5 * self.config.width
+        row = (1.0 - ndc[:, 1]) * 0.5 * self.config.height
+        in_view = ((w > 0) & (ndc[:, 2] >= -1) & (ndc[:, 2] <= 1) & (col >= 0)
+                   & (col < self.config.width) & (row >= 0) & (row < self.config.height))
+        return np.stack((col, row), axis=1), in_view
