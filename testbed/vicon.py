@@ -25,7 +25,8 @@ bridge such as ``vicon_bridge``). This module reproduces what the ground side se
   (``dropout_probability``); occlusion bursts per body, a Poisson process of ``occlusion_rate_hz``
   with exponentially distributed durations of mean ``occlusion_mean_s`` (in continuous time,
   independent of the frame rate); and scheduled per-vehicle ``blackouts`` for fault rehearsal
-  (start inclusive, end exclusive). A whole frame may also be lost (``frame_loss_probability``).
+  (start inclusive, end exclusive). A whole frame may also be lost (``frame_loss_probability``),
+  and a body outside the tracked volume (``volume_min``/``volume_max``, when given) is not seen.
 
 Defaults match a well-set-up lab. Merriaux et al., "A Study of Vicon System Positioning
 Performance", Sensors 17(7):1591, 2017: static mean absolute error 0.15 mm, variability below
@@ -110,8 +111,18 @@ class ViconConfig:
     occlusion_mean_s: float = field(default=0.1, metadata=spec(gt=0.0, le=60.0, unit="s",
                                     doc="mean duration of an occlusion burst"))
     blackouts: tuple[ViconBlackout, ...] = field(default=(), metadata=spec())
+    volume_min: tuple[float, float, float] | None = field(default=None, metadata=spec(
+        unit="m", doc="lower corner of the tracked volume (none: unlimited)"))
+    volume_max: tuple[float, float, float] | None = field(default=None, metadata=spec(
+        unit="m", doc="upper corner of the tracked volume (none: unlimited)"))
 
     def __post_init__(self) -> None:
+        if (self.volume_min is None) != (self.volume_max is None):
+            raise ValueError("give both volume_min and volume_max, or neither")
+        if self.volume_min is not None and not all(
+                lo < hi for lo, hi in zip(self.volume_min, self.volume_max)):
+            raise ValueError(f"volume_min {self.volume_min} must be below volume_max "
+                             f"{self.volume_max} on every axis")
         if self.jitter_s > self.latency_s:
             raise ValueError(
                 f"jitter_s ({self.jitter_s} s) must not exceed latency_s ({self.latency_s} s): "
@@ -286,6 +297,8 @@ class Vicon:
         dp = rng.standard_normal((self.n_bodies, 3)) * cfg.position_noise_m
         dr = rng.standard_normal((self.n_bodies, 3)) * cfg.attitude_noise_rad
         visible = ~(dropped | self.occluded(t))
+        if cfg.volume_min is not None:
+            visible &= np.all((p >= cfg.volume_min) & (p <= cfg.volume_max), axis=1)
         if frame_lost or not visible.any():
             return 0
         arrival = max(t + cfg.latency_s + jitter, self._last_arrival)

@@ -195,6 +195,18 @@ def test_blackout_publishes_nothing_for_that_vehicle_only():
         assert np.count_nonzero((c >= 2.0) & (c < 2.5)) == 50
 
 
+def test_body_outside_tracked_volume_is_not_seen():
+    cfg = ViconConfig(volume_min=(-3.0, -3.0, 0.0), volume_max=(3.0, 3.0, 3.0), **QUIET)
+    vicon = Vicon(cfg, 3, np.random.default_rng(6))
+    inside = np.array([[0.0, 0.0, 1.0], [2.9, -2.9, 2.9], [3.2, 0.0, 1.0]])
+    s = run(vicon, 1.0, rate_hz=100.0, positions=inside)
+    np.testing.assert_array_equal(np.bincount(s.vehicle, minlength=3), [100, 100, 0])
+    with pytest.raises(ValueError, match="both"):
+        ViconConfig(volume_min=(0.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="below"):
+        ViconConfig(volume_min=(0.0, 0.0, 0.0), volume_max=(1.0, -1.0, 1.0))
+
+
 def test_blackout_of_unknown_vehicle_is_an_error():
     cfg = ViconConfig(blackouts=(ViconBlackout("ghost", 1.0, 2.0),))
     with pytest.raises(ValueError, match="ghost"):
