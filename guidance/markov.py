@@ -9,12 +9,15 @@ every agent's next bin in one vectorised pass from those rows.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 __all__ = [
     "hellinger_distance",
     "alpha_weights",
     "markov_matrix",
+    "TransitionKernel",
     "transition_kernel",
     "draw_next_bins",
     "draw_from",
@@ -24,7 +27,7 @@ _TOL = 1e-9
 
 
 def _check_distribution(name: str, v: np.ndarray) -> None:
-    if np.any(~np.isfinite(v)) or np.any(v < -_TOL):
+    if not (np.isfinite(v).all() and (v >= -_TOL).all()):
         raise ValueError(f"{name} must be finite and non-negative")
     sums = np.sum(v, axis=-1)
     if np.any(np.abs(sums - 1.0) > 1e-6):
@@ -41,8 +44,12 @@ def hellinger_distance(pi: np.ndarray, f: np.ndarray) -> float | np.ndarray:
     f = np.asarray(f, dtype=float)
     _check_distribution("pi", pi)
     _check_distribution("f", f)
-    d = np.sqrt(np.clip(pi, 0.0, None)) - np.sqrt(np.clip(f, 0.0, None))
-    h = np.clip(np.sqrt(0.5 * np.sum(d * d, axis=-1)), 0.0, 1.0)
+    return _hellinger(pi, f)
+
+
+def _hellinger(pi: np.ndarray, f: np.ndarray) -> float | np.ndarray:
+    d = np.sqrt(np.maximum(pi, 0.0)) - np.sqrt(np.maximum(f, 0.0))
+    h = np.minimum(np.sqrt(0.5 * np.sum(d * d, axis=-1)), 1.0)
     return float(h) if np.ndim(h) == 0 else h
 
 
@@ -55,7 +62,7 @@ def alpha_weights(distances: np.ndarray) -> np.ndarray:
     at distance 0.
     """
     d = np.asarray(distances, dtype=float)
-    if np.any(~np.isfinite(d)) or np.any(d < 0.0):
+    if not (np.isfinite(d).all() and (d >= 0.0).all()):
         raise ValueError("distances must be finite and non-negative")
     return 1.0 - d / (np.max(d, axis=-1, keepdims=True) + 1.0)
 
@@ -86,28 +93,47 @@ def markov_matrix(pi: np.ndarray, xi: float, alpha: np.ndarray) -> np.ndarray:
     return m
 
 
-def transition_kernel(pi: np.ndarray, alpha_matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-bin pieces of eq. (3) for sampling: ``(cdf (n, n), a_self (n,))``.
+@dataclass(frozen=True)
+class TransitionKernel:
+    """The rows of eq. (3) that agents in ``bins`` sample from, without ``xi`` (see
+    :func:`transition_kernel`): ``bins`` (m,) sorted, ``cdf`` (m, n), ``a_self`` (m,)."""
 
-    For an agent in bin ``p`` with its own alpha ``A[p]`` (``alpha_matrix`` row ``p``), row ``p``
-    of its matrix is ``xi * A[p,p] * K[p] + (1 - xi * A[p,p]) * e_p`` with
-    ``K[p, q] = pi[q] A[p, q] / (pi . A[p])``. Returns the cumulative sums of ``K`` along each row
-    (the last entry of every row exactly 1) and ``A[p, p]``.
+    bins: np.ndarray
+    cdf: np.ndarray
+    a_self: np.ndarray
+
+
+def transition_kernel(pi: np.ndarray, alpha: np.ndarray,
+                      bins: np.ndarray | None = None) -> TransitionKernel:
+    """Per-bin pieces of eq. (3) for sampling, for the agents' own bins ``bins``.
+
+    ``alpha`` (m, n): row k is the alpha of an agent in bin ``bins[k]`` (``bins`` sorted and
+    unique; ``None`` = every bin, then ``alpha`` is (n, n), e.g. ``alpha_weights(distances)``).
+    For an agent in bin ``p`` with alpha ``a``, row ``p`` of its matrix is
+    ``xi * a[p] * K + (1 - xi * a[p]) * e_p`` with ``K[q] = pi[q] a[q] / (pi . a)``. The kernel
+    holds the cumulative sums of ``K`` (last entry of each row exactly 1) and ``a[p]``.
     """
     pi = np.asarray(pi, dtype=float)
-    a = np.asarray(alpha_matrix, dtype=float)
     _check_distribution("pi", pi)
-    if a.shape != (pi.size, pi.size):
-        raise ValueError(f"alpha_matrix must be ({pi.size}, {pi.size}), got {a.shape}")
+    return _kernel(pi, np.asarray(alpha, dtype=float), bins)
+
+
+def _kernel(pi: np.ndarray, a: np.ndarray, bins: np.ndarray | None) -> TransitionKernel:
+    n = pi.size
+    rows = np.arange(n) if bins is None else np.asarray(bins, dtype=np.int64)
+    if a.shape != (rows.size, n):
+        raise ValueError(f"alpha must be ({rows.size}, {n}), got {a.shape}")
+    if rows.size and (np.any(np.diff(rows) <= 0) or rows[0] < 0 or rows[-1] >= n):
+        raise ValueError(f"bins must be sorted, unique and in 0..{n - 1}")
     weighted = a * pi[None, :]
-    norm = weighted.sum(axis=1)
-    if np.any(norm <= 0.0):
-        raise ValueError("pi . alpha must be > 0 for every bin")
     cdf = np.cumsum(weighted, axis=1)
-    cdf /= cdf[:, -1:]
-    # Entries past the last bin of positive probability are exactly 1, so an inverse-CDF search
-    # with u < 1 never lands on a bin of zero probability.
-    return cdf, np.diagonal(a).copy()
+    total = cdf[:, -1:]
+    if np.any(total <= 0.0):
+        raise ValueError("pi . alpha must be > 0 for every bin")
+    cdf /= total
+    # Entries past the last bin of positive probability are exactly 1 (x / x), so an inverse-CDF
+    # search with u < 1 never lands on a bin of zero probability.
+    return TransitionKernel(bins=rows, cdf=cdf, a_self=a[np.arange(rows.size), rows].copy())
 
 
 def _search_rows(cdf: np.ndarray, rows: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -122,32 +148,33 @@ def _search_rows(cdf: np.ndarray, rows: np.ndarray, u: np.ndarray) -> np.ndarray
 def draw_next_bins(
     current_bins: np.ndarray,
     xi: np.ndarray | float,
-    kernel: tuple[np.ndarray, np.ndarray],
+    kernel: TransitionKernel,
     z: np.ndarray,
 ) -> np.ndarray:
     """Method 1 lines 9-10 for all agents at once: target bin by the inverse CDF of row ``p``.
 
-    ``current_bins`` (N,) bins in 0..n-1, ``xi`` (N,) or scalar in [0, 1], ``kernel`` from
-    :func:`transition_kernel`, ``z`` (N,) uniform numbers in [0, 1). Agent j gets the ``s`` with
-    ``sum_{q<s} M[p,q] <= z_j < sum_{q<=s} M[p,q]``, M being eq. (3) with the alpha of bin ``p``.
+    ``current_bins`` (N,) bins (each one of ``kernel.bins``), ``xi`` (N,) or scalar in [0, 1],
+    ``kernel`` from :func:`transition_kernel`, ``z`` (N,) uniform numbers in [0, 1). Agent j gets
+    the ``s`` with ``sum_{q<s} M[p,q] <= z_j < sum_{q<=s} M[p,q]``, M being eq. (3) with the
+    alpha of bin ``p``.
     """
-    cdf, a_self = kernel
     p = np.asarray(current_bins)
     z = np.asarray(z, dtype=float)
-    n = cdf.shape[0]
     if p.shape != z.shape or p.ndim != 1:
         raise ValueError(f"current_bins {p.shape} and z {z.shape} must be the same (N,) shape")
-    if np.any((p < 0) | (p >= n)):
-        raise ValueError(f"current bins must be in 0..{n - 1}")
+    k = np.searchsorted(kernel.bins, p)
+    if np.any(k >= kernel.bins.size) or np.any(kernel.bins[np.minimum(k, kernel.bins.size - 1)] != p):
+        raise ValueError("every current bin must be one of the kernel's bins")
+    cdf = kernel.cdf
     xi = np.broadcast_to(np.asarray(xi, dtype=float), p.shape)
-    a = xi * a_self[p]                      # probability mass spread over K[p]
+    a = xi * kernel.a_self[k]               # probability mass spread over K
     stay = 1.0 - a                          # extra mass on the own bin
-    below = a * np.where(p > 0, cdf[p, np.maximum(p - 1, 0)], 0.0)   # CDF just before bin p
-    upto = a * cdf[p, p] + stay             # CDF at bin p
+    below = a * np.where(p > 0, cdf[k, np.maximum(p - 1, 0)], 0.0)   # CDF just before bin p
+    upto = a * cdf[k, p] + stay             # CDF at bin p
     safe_a = np.where(a > 0.0, a, 1.0)
     u = np.where(z < below, z / safe_a, (z - stay) / safe_a)
     u = np.clip(u, 0.0, np.nextafter(1.0, 0.0))
-    s = _search_rows(cdf, p, u)
+    s = _search_rows(cdf, k, u)
     return np.where((a <= 0.0) | ((z >= below) & (z < upto)), p, s)
 
 
@@ -159,6 +186,10 @@ def draw_from(pi: np.ndarray, z: np.ndarray) -> np.ndarray:
     """
     pi = np.asarray(pi, dtype=float)
     _check_distribution("pi", pi)
+    return _draw_from(pi, z)
+
+
+def _draw_from(pi: np.ndarray, z: np.ndarray) -> np.ndarray:
     cdf = np.cumsum(pi)
     cdf /= cdf[-1]
     cdf[np.flatnonzero(pi > 0.0)[-1]:] = 1.0

@@ -27,11 +27,13 @@ import numpy as np
 from guidance.bins import BinGrid
 from guidance.consensus import consensus_estimate, exact_distribution
 from guidance.markov import (
+    _check_distribution,
+    _draw_from,
+    _hellinger,
+    _kernel,
     alpha_weights,
-    draw_from,
     draw_next_bins,
     hellinger_distance,
-    transition_kernel,
 )
 
 __all__ = ["exact_estimate", "psg_step", "Damage", "PsgSettings", "SimulationResult", "simulate"]
@@ -74,6 +76,9 @@ def psg_step(
     if bins.ndim != 1 or not np.issubdtype(bins.dtype, np.integer):
         raise ValueError("current_bins must be a 1-D integer array")
     pi = np.asarray(pi, dtype=float)
+    if pi.ndim != 1:
+        raise ValueError(f"pi must be a 1-D probability vector, got shape {pi.shape}")
+    _check_distribution("pi", pi)
     d = _distances(distances)
     n = pi.size
     if d.shape != (n, n):
@@ -85,7 +90,7 @@ def psg_step(
 
     if estimate is None:
         f = exact_estimate(bins, n)
-        xi_all = np.full(bins.size, hellinger_distance(pi, f) if inside.any() else 1.0)
+        xi_all = np.full(bins.size, _hellinger(pi, f) if inside.any() else 1.0)
     else:
         est = np.asarray(estimate, dtype=float)
         if est.shape == (n,):
@@ -98,10 +103,17 @@ def psg_step(
             raise ValueError(f"estimate must be ({n},) or ({bins.size}, {n}), got {est.shape}")
     xi_all = np.where(inside, xi_all, 1.0)
 
-    targets = draw_from(pi, z)
-    if not homogeneous and inside.any():
-        kernel = transition_kernel(pi, alpha_weights(d))
-        targets[inside] = draw_next_bins(bins[inside], xi_all[inside], kernel, z[inside])
+    if homogeneous:
+        return _draw_from(pi, z), xi_all
+    if inside.all():
+        targets = np.empty(bins.size, dtype=np.int64)
+    else:
+        targets = _draw_from(pi, z)
+    if inside.any():
+        own = bins[inside]
+        occupied = np.flatnonzero(np.bincount(own, minlength=n))  # only their rows are needed
+        kernel = _kernel(pi, alpha_weights(d[occupied]), occupied)
+        targets[inside] = draw_next_bins(own, xi_all[inside], kernel, z[inside])
     return targets, xi_all
 
 
