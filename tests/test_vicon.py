@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from drones.config import ConfigError, from_table
-from testbed.vicon import Vicon, ViconBlackout, ViconConfig, quat_multiply, small_rotation
+from testbed.vicon import (
+    Vicon, ViconBlackout, ViconConfig, ViconSamples, quat_multiply, small_rotation,
+)
 
 PHYSICS_HZ = 240.0
 QUIET = dict(dropout_probability=0.0, occlusion_rate_hz=0.0)
@@ -262,3 +268,111 @@ def test_defaults_are_a_real_lab():
     assert cfg.position_noise_m < 0.001  # sub-millimetre
     assert 0.001 <= cfg.latency_s <= 0.010  # a few ms
     assert 2 * cfg.jitter_s <= cfg.period_s  # the ordered stream never queues at defaults
+
+
+# ---- property tests: any valid configuration behaves like a motion-capture stream ----------
+
+
+def as_table(obj) -> dict:
+    """A frozen config dataclass as the TOML table that would load it (None keys left out)."""
+    def conv(v):
+        if dataclasses.is_dataclass(v):
+            return as_table(v)
+        if isinstance(v, tuple):
+            return [conv(x) for x in v]
+        return v
+    return {f.name: conv(getattr(obj, f.name)) for f in dataclasses.fields(obj)
+            if getattr(obj, f.name) is not None}
+
+
+@st.composite
+def vicon_configs(draw, n_bodies: int = 3):
+    latency = draw(st.floats(0.0, 0.05))
+    blackouts = draw(st.lists(st.builds(
+        lambda v, s, d: ViconBlackout(v, s, s + d), st.integers(0, n_bodies - 1),
+        st.floats(0.0, 1.0), st.floats(0.01, 0.5)), max_size=3))
+    return ViconConfig(
+        rate_hz=draw(st.floats(10.0, 500.0)),
+        latency_s=latency,
+        jitter_s=draw(st.floats(0.0, 1.0)) * latency,
+        position_noise_m=draw(st.floats(0.0, 0.01)),
+        attitude_noise_rad=draw(st.floats(0.0, 0.1)),
+        dropout_probability=draw(st.floats(0.0, 1.0)),
+        frame_loss_probability=draw(st.floats(0.0, 0.5)),
+        occlusion_rate_hz=draw(st.floats(0.0, 5.0)),
+        occlusion_mean_s=draw(st.floats(0.001, 1.0)),
+        blackouts=tuple(blackouts),
+    )
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(cfg=vicon_configs(), seed=st.integers(0, 2**32 - 1),
+       steps=st.lists(st.floats(1e-4, 0.05), min_size=1, max_size=150))
+def test_property_any_config_gives_an_ordered_plausible_stream(cfg, seed, steps):
+    n = 3
+    times = np.cumsum(steps)
+    p_true = np.arange(9.0).reshape(3, 3)
+    q_true = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
+
+    def one_run():
+        vicon = Vicon(cfg, n, np.random.default_rng(seed))
+        got = []
+        for t in times:
+            vicon.update(t, p_true, q_true)
+            s = vicon.arrived(t)
+            assert np.all(s.arrival_times <= t + 1e-9)
+            got.append(s)
+        got.append(vicon.arrived(np.inf))
+        assert vicon.in_flight == 0
+        assert vicon.frames_captured <= len(times)
+        return [x for x in got if len(x)], vicon
+    runs, vicon = one_run()
+    again, _ = one_run()
+    assert len(runs) == len(again)
+    for a, b in zip(runs, again):
+        np.testing.assert_array_equal(a.positions, b.positions)
+        np.testing.assert_array_equal(a.arrival_times, b.arrival_times)
+    if not runs:
+        return
+    s = concat(runs)
+    assert len(s) == vicon.samples_published <= vicon.frames_captured * n
+    assert np.all(np.isin(s.capture_times, times))
+    delay = s.arrival_times - s.capture_times
+    assert np.all(delay >= cfg.latency_s - cfg.jitter_s - 1e-12)
+    assert np.all(np.diff(s.arrival_times) >= 0) and np.all(np.diff(s.capture_times) >= 0)
+    np.testing.assert_allclose(np.linalg.norm(s.quaternions, axis=1), 1.0, atol=1e-12)
+    assert np.all(np.abs(s.positions - p_true[s.vehicle]) <= 10 * cfg.position_noise_m + 1e-15)
+    for b in cfg.blackouts:
+        hit = (s.vehicle == b.vehicle) & (s.capture_times >= b.start_s) & (
+            s.capture_times < b.end_s)
+        assert not hit.any()
+
+
+def concat(parts):
+    return ViconSamples(*(np.concatenate([getattr(x, f) for x in parts]) for f in (
+        "vehicle", "positions", "quaternions", "capture_times", "arrival_times")))
+
+
+@settings(max_examples=60, deadline=None)
+@given(cfg=vicon_configs())
+def test_property_config_round_trips_through_a_toml_table(cfg):
+    assert from_table(ViconConfig, as_table(cfg), "exp.toml", "vicon") == cfg
+
+
+def bounded_fields(cls):
+    return [(f.name, f.metadata) for f in dataclasses.fields(cls)
+            if any(f.metadata.get(k) is not None for k in ("ge", "gt", "le", "lt"))
+            and f.type in ("float", "int", float, int)]
+
+
+@settings(max_examples=80, deadline=None)
+@given(data=st.data())
+def test_property_out_of_range_values_name_file_and_key(data):
+    name, meta = data.draw(st.sampled_from(bounded_fields(ViconConfig)))
+    below = [b - data.draw(st.floats(1e-6, 1e3)) for b in (meta["ge"],) if b is not None]
+    below += [meta["gt"] - data.draw(st.floats(0.0, 1e3))] if meta["gt"] is not None else []
+    above = [b + data.draw(st.floats(1e-6, 1e3)) for b in (meta["le"],) if b is not None]
+    above += [meta["lt"] + data.draw(st.floats(0.0, 1e3))] if meta["lt"] is not None else []
+    value = data.draw(st.sampled_from(below + above))
+    with pytest.raises(ConfigError, match=rf"^exp\.toml: vicon\.{name}: .*out of range"):
+        from_table(ViconConfig, {name: value}, "exp.toml", "vicon")
