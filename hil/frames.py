@@ -37,6 +37,8 @@ __all__ = [
     "body_rates_flu_to_frd",
     "body_rates_frd_to_flu",
     "yaw_of_quat",
+    "euler_from_quat_wxyz",
+    "quat_wxyz_from_euler",
 ]
 
 _S = np.sqrt(0.5)
@@ -147,3 +149,33 @@ def body_rates_flu_to_frd(w: np.ndarray) -> np.ndarray:
 def body_rates_frd_to_flu(w: np.ndarray) -> np.ndarray:
     """Body angular rates (rad/s) FRD to FLU (the same flip)."""
     return body_rates_flu_to_frd(w)
+
+
+def euler_from_quat_wxyz(q_wxyz: np.ndarray) -> np.ndarray:
+    """Roll, pitch, yaw (rad, intrinsic z-y-x as MAVLink's ATTITUDE and VISION_POSITION_ESTIMATE)
+    of PX4 wxyz quaternions; returns ``(..., 3)``."""
+    q = _check_quat(q_wxyz)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.stack([roll, pitch, yaw], axis=-1)
+
+
+def quat_wxyz_from_euler(rpy: np.ndarray) -> np.ndarray:
+    """wxyz quaternions of roll, pitch, yaw (rad, z-y-x), the inverse of :func:`euler_from_quat_wxyz`."""
+    a = np.asarray(rpy, dtype=float)
+    if a.shape[-1] != 3:
+        raise ValueError(f"expected (roll, pitch, yaw), got shape {a.shape}")
+    cr, sr = np.cos(a[..., 0] / 2), np.sin(a[..., 0] / 2)
+    cp, sp = np.cos(a[..., 1] / 2), np.sin(a[..., 1] / 2)
+    cy, sy = np.cos(a[..., 2] / 2), np.sin(a[..., 2] / 2)
+    return np.stack(
+        [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ],
+        axis=-1,
+    )

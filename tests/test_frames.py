@@ -88,6 +88,18 @@ def test_body_rates_round_trip(w):
     np.testing.assert_allclose(frames.body_rates_flu_to_frd(w), B @ w)
 
 
+@given(quat_raw)
+def test_euler_round_trip(q):
+    if np.linalg.norm(q) < 1e-3:
+        return
+    q = _unit(q)
+    rpy = frames.euler_from_quat_wxyz(q)
+    if abs(abs(rpy[1]) - np.pi / 2) < 1e-3:  # gimbal lock: angles not unique
+        return
+    back = frames.quat_wxyz_from_euler(rpy)
+    assert abs(abs(np.dot(back, q)) - 1.0) < 1e-9  # same rotation, up to sign
+
+
 def test_bad_shapes_raise():
     import pytest
 
