@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from drones.config import ConfigError, from_table
 from testbed.radio import RadioConfig, RadioLink, RadioOutage
@@ -130,3 +134,68 @@ def test_config_errors():
     assert cfg.reorder and cfg.outages == (RadioOutage(1, 0.0, 1.0),)
     with pytest.raises(ValueError, match="vehicle 4"):
         RadioLink(cfg.__class__(outages=(RadioOutage(4, 0.0, 1.0),)), 2, np.random.default_rng(0))
+
+
+# ---- property tests -----------------------------------------------------------------------
+
+
+@st.composite
+def radio_configs(draw, n: int = 3):
+    latency = draw(st.floats(0.0, 0.2))
+    outages = draw(st.lists(st.builds(
+        lambda v, s, d: RadioOutage(v, s, s + d), st.integers(0, n - 1), st.floats(0.0, 1.0),
+        st.floats(0.01, 0.5)), max_size=3))
+    return RadioConfig(
+        latency_s=latency, jitter_s=draw(st.floats(0.0, 1.0)) * latency,
+        loss_probability=draw(st.floats(0.0, 1.0)), burst_rate_hz=draw(st.floats(0.0, 5.0)),
+        burst_mean_s=draw(st.floats(0.001, 1.0)), reorder=draw(st.booleans()),
+        outages=tuple(outages),
+    )
+
+
+def as_table(obj) -> dict:
+    def conv(v):
+        if dataclasses.is_dataclass(v):
+            return as_table(v)
+        return [conv(x) for x in v] if isinstance(v, tuple) else v
+    return {f.name: conv(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+
+
+@settings(max_examples=60, deadline=None)
+@given(cfg=radio_configs(), seed=st.integers(0, 2**32 - 1),
+       sends=st.lists(st.tuples(st.floats(0.0, 0.05), st.integers(0, 2)), min_size=1,
+                      max_size=200))
+def test_property_every_packet_is_delivered_once_or_counted_lost(cfg, seed, sends):
+    def one_run():
+        link = RadioLink(cfg, 3, np.random.default_rng(seed))
+        t, got = 0.0, []
+        for k, (dt, v) in enumerate(sends):
+            t += dt
+            link.send(t, v, k)
+            out = link.deliver(t)
+            assert all(d.delivery_time <= t + 1e-9 for d in out)
+            got.extend(out)
+        got.extend(link.deliver(np.inf))
+        return link, got
+    link, got = one_run()
+    assert one_run()[1] == got
+    keys = [d.payload for d in got]
+    assert len(set(keys)) == len(keys)  # never duplicated
+    assert len(got) + int(link.lost.sum()) == len(sends) == int(link.sent.sum())
+    assert link.in_flight == 0
+    for d in got:
+        assert cfg.latency_s - cfg.jitter_s - 1e-12 <= d.delivery_time - d.sent_time
+        assert not any(v == d.vehicle and s <= d.sent_time < e for v, s, e in
+                       [(o.vehicle, o.start_s, o.end_s) for o in cfg.outages])
+        if cfg.reorder:  # no queueing: the delay is the jittered latency itself
+            assert d.delivery_time - d.sent_time <= cfg.latency_s + cfg.jitter_s + 1e-12
+    if not cfg.reorder:
+        for v in range(3):
+            seq = [d.payload for d in got if d.vehicle == v]
+            assert seq == sorted(seq)  # in send order per vehicle
+
+
+@settings(max_examples=60, deadline=None)
+@given(cfg=radio_configs())
+def test_property_config_round_trips_through_a_toml_table(cfg):
+    assert from_table(RadioConfig, as_table(cfg), "exp.toml", "radio") == cfg
