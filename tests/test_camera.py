@@ -8,6 +8,8 @@ import math
 import numpy as np
 import pybullet as p
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from drones.config import ConfigError, from_table
 from testbed.camera import Camera, CameraConfig, load_egl
@@ -164,3 +166,62 @@ def test_config_checks():
         CameraConfig(position=(0, 0, 5), target=(0, 0, 0))
     with pytest.raises(ValueError, match="not connected"):
         Camera(12345, CFG)
+
+
+# ---- property tests -----------------------------------------------------------------------
+
+coord = st.floats(-10.0, 10.0)
+
+
+@st.composite
+def camera_configs(draw):
+    pos = np.array([draw(coord), draw(coord), draw(st.floats(0.5, 8.0))])
+    target = np.array([draw(coord), draw(coord), draw(st.floats(0.0, 3.0))])
+    forward = target - pos
+    if np.linalg.norm(forward) < 0.5:
+        target = pos + np.array([1.0, 0.0, -0.5])
+        forward = target - pos
+    # keep the view away from straight down, where world z cannot be "up"
+    if np.linalg.norm(np.cross(forward / np.linalg.norm(forward), [0, 0, 1])) < 0.05:
+        target = target + np.array([1.0, 0.0, 0.0])
+    return CameraConfig(position=tuple(pos), target=tuple(target),
+                        fov_deg=draw(st.floats(20.0, 120.0)), width=draw(st.integers(16, 1920)),
+                        height=draw(st.integers(16, 1080)))
+
+
+@pytest.fixture(scope="module")
+def client():
+    cid = p.connect(p.DIRECT)
+    yield cid
+    p.disconnect(cid)
+
+
+@settings(max_examples=80, deadline=None)
+@given(cfg=camera_configs(), u=st.floats(0.01, 0.99), v=st.floats(0.01, 0.99),
+       depth=st.floats(0.2, 30.0))
+def test_property_points_on_a_pixel_ray_project_to_that_pixel(client, cfg, u, v, depth):
+    cam = Camera(client, cfg)
+    (col, row), = cam.project(np.array([cfg.target]))[0]
+    assert col == pytest.approx(cfg.width / 2, abs=1e-6)
+    assert row == pytest.approx(cfg.height / 2, abs=1e-6)
+    # the ray through image point (u, v), built from the camera's own axes
+    eye = np.array(cfg.position)
+    rot = cam.view[:3, :3]  # rows: right, up, back
+    tan_half = np.tan(np.radians(cfg.fov_deg) / 2)
+    x = (2 * u - 1) * tan_half * cfg.width / cfg.height
+    y = (1 - 2 * v) * tan_half
+    direction = rot.T @ np.array([x, y, -1.0])
+    point = eye + depth * direction
+    pix, ok = cam.project(point[None])
+    assert ok[0] == (cfg.near_m <= depth <= cfg.far_m)
+    assert pix[0, 0] == pytest.approx(u * cfg.width, abs=1e-6 * cfg.width)
+    assert pix[0, 1] == pytest.approx(v * cfg.height, abs=1e-6 * cfg.height)
+
+
+@settings(max_examples=60, deadline=None)
+@given(cfg=camera_configs(), shadow=st.booleans(), renderer=st.sampled_from(["tiny", "egl"]))
+def test_property_config_round_trips_through_a_toml_table(cfg, shadow, renderer):
+    table = {k: list(v) if isinstance(v, tuple) else v for k, v in cfg.__dict__.items()}
+    table.update(shadow=shadow, renderer=renderer)
+    back = from_table(CameraConfig, table, "exp.toml", "camera")
+    assert back == CameraConfig(**{**cfg.__dict__, "shadow": shadow, "renderer": renderer})
