@@ -1,4 +1,4 @@
-"""Benchmark: one PSG step (Method 1 for every agent) for 200 and 10,000 agents over 25 and 400 bins.
+"""Benchmark: one PSG step (Method 1, every agent) for 200 and 10,000 agents, 25 and 400 bins.
 
 The figure is the median wall time of :func:`guidance.psg.psg_step` (exact estimate, eq. (1),
 (3), (4), one inverse-CDF draw per agent, kernel built inside the step). The baseline, run in the

@@ -74,7 +74,8 @@ class BinGrid:
         if len(origin) != 2 or not all(np.isfinite(origin)):
             raise ValueError(f"origin must be two finite coordinates in m, got {self.origin!r}")
         if len(band) != 2 or not all(np.isfinite(band)) or not band[1] > band[0]:
-            raise ValueError(f"z_band must be (z_lo, z_hi) with z_hi > z_lo in m, got {self.z_band!r}")
+            raise ValueError(
+                f"z_band must be (z_lo, z_hi) with z_hi > z_lo in m, got {self.z_band!r}")
         object.__setattr__(self, "rows", int(self.rows))
         object.__setattr__(self, "cols", int(self.cols))
         object.__setattr__(self, "layers", int(self.layers))
@@ -153,7 +154,8 @@ class BinGrid:
         r, c, l_ = (np.asarray(v) for v in (row, col, layer))
         if np.any((r < 0) | (r >= self.rows) | (c < 0) | (c >= self.cols)
                   | (l_ < 0) | (l_ >= self.layers)):
-            raise IndexError(f"(row, col, layer) outside a {self.rows}x{self.cols}x{self.layers} grid")
+            raise IndexError(
+                f"(row, col, layer) outside a {self.rows}x{self.cols}x{self.layers} grid")
         b = (l_ * self.rows + r) * self.cols + c
         return int(b) if b.ndim == 0 else b
 

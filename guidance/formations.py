@@ -126,11 +126,13 @@ def formation_from_weights(weights: np.ndarray, grid: BinGrid | int,
     n = grid if isinstance(grid, int) else grid.n_bins
     w = np.asarray(weights, dtype=float)
     if w.shape != (n,):
-        raise FormationError(source, None, f"expected {n} weights (one per bin), got shape {w.shape}")
+        raise FormationError(source, None,
+                             f"expected {n} weights (one per bin), got shape {w.shape}")
     if not np.all(np.isfinite(w)):
         raise FormationError(source, None, "weights must be finite")
     if np.any(w < 0.0):
-        raise FormationError(source, None, f"weights must be >= 0, bin {int(np.argmin(w))} is {w.min()!r}")
+        raise FormationError(source, None,
+                             f"weights must be >= 0, bin {int(np.argmin(w))} is {w.min()!r}")
     total = w.sum()
     if total <= 0.0:
         raise FormationError(source, None, "no bin set: all weights are zero")

@@ -163,7 +163,8 @@ def draw_next_bins(
     if p.shape != z.shape or p.ndim != 1:
         raise ValueError(f"current_bins {p.shape} and z {z.shape} must be the same (N,) shape")
     k = np.searchsorted(kernel.bins, p)
-    if np.any(k >= kernel.bins.size) or np.any(kernel.bins[np.minimum(k, kernel.bins.size - 1)] != p):
+    held = kernel.bins.size
+    if np.any(k >= held) or np.any(kernel.bins[np.minimum(k, held - 1)] != p):
         raise ValueError("every current bin must be one of the kernel's bins")
     cdf = kernel.cdf
     xi = np.broadcast_to(np.asarray(xi, dtype=float), p.shape)

@@ -186,6 +186,13 @@ class SimulationResult:
     consensus_error: np.ndarray
     eps_consensus: float
 
+    @property
+    def consensus_within_eps(self) -> np.ndarray:
+        """(K+1,) bool: iteration l's estimates were all within ``eps_consensus`` of F*
+        (False at index 0 and for exact runs, where no estimate was made)."""
+        with np.errstate(invalid="ignore"):
+            return self.consensus_error <= self.eps_consensus
+
 
 def simulate(
     grid: BinGrid,
@@ -211,7 +218,8 @@ def simulate(
     changes = {int(k): np.asarray(v, dtype=float) for k, v in (formation_changes or {}).items()}
     for k, v in changes.items():
         if v.shape != (n,) or not 1 <= k <= iterations:
-            raise ValueError(f"formation change at iteration {k}: needs ({n},) and 1 <= k <= {iterations}")
+            raise ValueError(
+                f"formation change at iteration {k}: needs ({n},) and 1 <= k <= {iterations}")
     if isinstance(agents, (int, np.integer)):
         if agents < 1:
             raise ValueError(f"need at least one agent, got {agents}")
@@ -225,7 +233,8 @@ def simulate(
         if dmg.iteration > iterations:
             raise ValueError(f"damage at iteration {dmg.iteration} after the last ({iterations})")
         if any(not 0 <= b < n for b in dmg.bins) or any(not 0 <= a < n_agents for a in dmg.agents):
-            raise ValueError(f"damage at iteration {dmg.iteration}: bin or agent index out of range")
+            raise ValueError(
+                f"damage at iteration {dmg.iteration}: bin or agent index out of range")
 
     distances = grid.step_distances()
     present = np.ones(n_agents, dtype=bool)
@@ -258,6 +267,9 @@ def simulate(
                                             settings.rounds)
                 estimate = result.estimates
                 rec_e[k] = result.max_error
+                if not result.within(settings.eps_consensus):
+                    log.debug("iteration %d: consensus error %.3g > eps_consensus %.3g",
+                              k, result.max_error, settings.eps_consensus)
             targets, xi = psg_step(bins[idx], pi, distances, rng, estimate=estimate,
                                    homogeneous=settings.homogeneous)
             rec_t[k] = int(np.count_nonzero(targets != bins[idx]))

@@ -52,7 +52,8 @@ def test_layered_mask():
 
 
 @pytest.mark.parametrize("text, line, words", [
-    ("XXXXX\nXXXX\nXXXXX\nXXXXX\nXXXXX\n", 2, "wrong size: the row has 4 bins, the grid has 5 columns"),
+    ("XXXXX\nXXXX\nXXXXX\nXXXXX\nXXXXX\n", 2,
+     "wrong size: the row has 4 bins, the grid has 5 columns"),
     ("XXXXX\nXXXXX\nXXXXX\nXXXXX\n", 4, "wrong size: layer 0 of the mask has 4 rows"),
     ("XXXXX\n" * 5 + "# extra\nXXXXX\n", 7, "wrong size: layer 0 of the mask has 6 rows"),
     ("# header\n.....\n.....\n..?..\n.....\n.....\n", 4, "unknown character '?'"),

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from drones.config import ConfigError, from_table
 from guidance.bins import BinGrid
 from guidance.formations import load_formation, parse_mask
 from guidance.markov import alpha_weights, hellinger_distance, markov_matrix
@@ -68,7 +69,8 @@ def test_swarm_repairs_itself_after_losing_the_top_bar(seed):
 
 
 def test_scattered_agents_come_back():
-    r = _fig1(0, damages=[Damage(iteration=20, agents=tuple(range(0, N_AGENTS, 2)), mode="scatter")])
+    half = tuple(range(0, N_AGENTS, 2))
+    r = _fig1(0, damages=[Damage(iteration=20, agents=half, mode="scatter")])
     assert r.present[-1].all()
     assert r.hellinger[20] > r.hellinger[19] + 0.15
     assert r.hellinger[ITERATIONS] < 0.2
@@ -93,6 +95,22 @@ def test_distributed_estimate_in_the_loop():
     assert np.nanmin(blind.xi[1:]) > 0.8
     assert blind.transitions[-5:].mean() > 3 * good.transitions[-5:].mean()
     assert blind.consensus_error[1:].min() > good.consensus_error[-5:].max()
+    # enough rounds: the estimates meet eps_consensus in most iterations (the random positions in
+    # the bins sometimes leave the neighbour graph badly connected), 50 rounds never do
+    many = _fig1(2, settings=PsgSettings(estimate="consensus", comm_radius=3.0, rounds=500,
+                                         eps_consensus=0.01))
+    assert many.consensus_within_eps[1:].mean() > 0.8
+    assert not np.any(good.consensus_error[1:] <= 0.01)
+    assert many.hellinger[ITERATIONS] < 0.2
+
+
+def test_settings_from_a_toml_table():
+    s = from_table(PsgSettings, {"estimate": "consensus", "rounds": 30}, "run.toml", "psg")
+    assert s == PsgSettings(estimate="consensus", rounds=30)
+    with pytest.raises(ConfigError, match=r"run.toml: psg.comm_radius: .*> 0 m"):
+        from_table(PsgSettings, {"comm_radius": 0.0}, "run.toml", "psg")
+    with pytest.raises(ConfigError, match=r"psg.estimate"):
+        from_table(PsgSettings, {"estimate": "oracle"}, "run.toml", "psg")
 
 
 def _method1_loop(bins, pi, distances, z, f):
