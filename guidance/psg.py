@@ -8,8 +8,9 @@ gives each agent exactly the target the per-agent loop of Method 1 would give fo
 
 **Agents outside every bin** (bin ``-1``, see :meth:`guidance.bins.BinGrid.bin_of`) draw their
 target from ``pi`` itself: that is row (3) with ``xi = 1`` and ``alpha = 1``, the move of an agent
-that knows nothing of its place in the formation. Their reported ``xi`` is 1, they are left out of
-the exact estimate, and a drift out of the grid counts as a transition when they re-enter.
+that knows nothing of its place in the formation, and it flies back into the grid. Their
+reported ``xi`` is 1 and they are left out of the exact estimate. (A caller that would rather
+keep such an agent near where it is can map it with :meth:`BinGrid.nearest_bin` first.)
 
 :func:`simulate` is the guidance-only run (every agent reaches its target bin each iteration), the
 quick mode for tuning a formation, with formation changes and damage mid-run.

@@ -177,3 +177,22 @@ def test_draw_from_pi_is_the_homogeneous_row():
     assert draw_from(pi, z).tolist() == [1, 1, 3, 3, 4, 4]
     got = draw_from(pi, np.random.default_rng(2).random(200_000))
     np.testing.assert_allclose(np.bincount(got, minlength=6) / 200_000, pi, atol=0.005)
+
+
+def test_kernel_for_a_subset_of_bins():
+    rng = np.random.default_rng(5)
+    d = BinGrid.square(4, 4, 1.0).step_distances()
+    pi = rng.dirichlet(np.ones(16))
+    full = transition_kernel(pi, alpha_weights(d))
+    rows = np.array([2, 7, 11])
+    part = transition_kernel(pi, alpha_weights(d[rows]), rows)
+    np.testing.assert_array_equal(part.cdf, full.cdf[rows])
+    np.testing.assert_array_equal(part.a_self, 1.0)
+    bins = rng.choice(rows, 500)
+    z = rng.random(500)
+    np.testing.assert_array_equal(draw_next_bins(bins, 0.7, part, z),
+                                  draw_next_bins(bins, 0.7, full, z))
+    with pytest.raises(ValueError, match="kernel's bins"):
+        draw_next_bins(np.array([3]), 0.7, part, np.array([0.5]))
+    with pytest.raises(ValueError, match="sorted"):
+        transition_kernel(pi, alpha_weights(d[[7, 2]]), np.array([7, 2]))
