@@ -1,0 +1,197 @@
+"""The onboard state estimator: IMU dead reckoning corrected by late motion-capture poses.
+
+:class:`Estimator` keeps, for N vehicles, position and velocity (world, m, m/s), attitude (body
+to world) and a gyro bias. Every IMU sample propagates the state to the present
+(:meth:`Estimator.predict`); a motion-capture pose, which was *captured* some time before it
+*arrives*, is compared with the estimate the filter had at the capture time (kept in a short
+history), and the innovation corrects the present state (:meth:`Estimator.fuse`). This is the
+delayed-measurement complementary filter that PX4's EKF2 and the Crazyflie's estimators use in
+spirit: the fusion horizon is the capture time, the output is predicted forward to now.
+
+Position and velocity follow a second-order complementary filter of bandwidth
+``position_bandwidth_rad_s`` (per-sample gains ``2 zeta w dt`` and ``w^2 dt``, ``dt`` the time
+between fused captures); attitude is pulled towards the measured one at ``attitude_gain_1_s``,
+and the gyro bias integrates the attitude innovation.
+
+Health: a vehicle is *degraded* before its first pose, when no pose captured within the last
+``degraded_after_s`` has been fused, and until ``recover_samples`` poses have been fused after a
+gap. After a gap the first pose resets position and attitude (no slow pull back over metres).
+Poses older than the history (``history_s``) are dropped and counted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drones.config import spec
+from drones.model import GRAVITY
+from drones.rotations import exp_so3, log_so3, matrix_to_quat, quat_to_matrix
+
+__all__ = ["EstimatorConfig", "Estimator"]
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Tuning and health limits of the onboard estimator."""
+
+    position_bandwidth_rad_s: float = field(default=8.0, metadata=spec(gt=0.0, le=100.0, unit="rad/s"))
+    position_zeta: float = field(default=0.9, metadata=spec(gt=0.0, le=5.0))
+    attitude_gain_1_s: float = field(default=5.0, metadata=spec(gt=0.0, le=100.0, unit="1/s"))
+    gyro_bias_gain_1_s: float = field(default=0.5, metadata=spec(ge=0.0, le=10.0, unit="1/s"))
+    degraded_after_s: float = field(default=0.25, metadata=spec(gt=0.0, le=10.0, unit="s"))
+    recover_samples: int = field(default=3, metadata=spec(ge=1, le=100))
+    history_s: float = field(default=0.5, metadata=spec(gt=0.0, le=5.0, unit="s"))
+    max_sample_interval_s: float = field(
+        default=0.05, metadata=spec(gt=0.0, le=1.0, unit="s", doc="cap of dt in the per-sample gains"))
+
+
+class Estimator:
+    """Delayed-fusion estimator for N vehicles; IMU at a fixed step ``dt`` s."""
+
+    def __init__(self, n: int, dt: float, config: EstimatorConfig | None = None) -> None:
+        self.n = int(n)
+        self.dt = float(dt)
+        self.config = config or EstimatorConfig()
+        n = self.n
+        self.position = np.zeros((n, 3))
+        self.velocity = np.zeros((n, 3))
+        self._r_raw = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()  # gyro-integrated attitude
+        self._corr = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()  # world-frame correction
+        self.gyro_bias = np.zeros((n, 3))
+        self.rates = np.zeros((n, 3))
+        self.initialised = np.zeros(n, dtype=bool)
+        self.last_capture = np.full(n, -np.inf)
+        self.since_gap = np.zeros(n, dtype=int)
+        self.dropped_old = np.zeros(n, dtype=int)
+        # Latency seen at fusion (arrival - capture), accumulated per vehicle.
+        self.latency_sum = np.zeros(n)
+        self.latency_count = np.zeros(n, dtype=int)
+        self.last_latency = np.full(n, np.nan)
+        h = int(np.ceil(self.config.history_s / self.dt)) + 2
+        self._h = h
+        self._times = np.full(h, -np.inf)
+        self._pbuf = np.zeros((h, n, 3))  # position minus the cumulative offset at record time
+        self._rbuf = np.broadcast_to(np.eye(3), (h, n, 3, 3)).copy()
+        self._offset = np.zeros((n, 3))
+        self._head = -1
+        self._g = np.array([0.0, 0.0, -GRAVITY])
+
+    # --- outputs ---
+    @property
+    def rotation(self) -> np.ndarray:
+        """Estimated attitude (N, 3, 3), body to world."""
+        return self._corr @ self._r_raw
+
+    @property
+    def quaternion(self) -> np.ndarray:
+        """Estimated attitude (N, 4) xyzw."""
+        return matrix_to_quat(self.rotation)
+
+    def degraded(self, now: float) -> np.ndarray:
+        """(N,) bool: no usable motion capture (see the module docstring)."""
+        c = self.config
+        return (~self.initialised) | (now - self.last_capture > c.degraded_after_s) | (
+            self.since_gap < c.recover_samples)
+
+    def mean_latency(self) -> np.ndarray:
+        """Mean latency (arrival - capture) of the fused poses per vehicle, s (NaN if none)."""
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return self.latency_sum / self.latency_count
+
+    # --- propagation ---
+    def predict(self, now: float, gyro: np.ndarray, accel: np.ndarray) -> None:
+        """Propagate by ``dt`` to ``now`` with body rates ``gyro`` (N, 3) rad/s and specific force
+        ``accel`` (N, 3) m/s^2 measured over the step, and record the state in the history."""
+        dt = self.dt
+        w = gyro - self.gyro_bias
+        self.rates = w
+        r = self._corr @ self._r_raw
+        a_world = np.einsum("nij,nj->ni", r, accel) + self._g
+        self.position += self.velocity * dt + 0.5 * a_world * dt * dt
+        self.velocity += a_world * dt
+        self._r_raw = self._r_raw @ exp_so3(w * dt)
+        self._head = (self._head + 1) % self._h
+        self._times[self._head] = now
+        self._pbuf[self._head] = self.position - self._offset
+        self._rbuf[self._head] = self._r_raw
+
+    # --- correction ---
+    def fuse(
+        self,
+        now: float,
+        vehicles: np.ndarray,
+        capture_times: np.ndarray,
+        positions: np.ndarray,
+        quaternions: np.ndarray,
+    ) -> None:
+        """Fuse poses that arrived by ``now``: vehicle indices (M,), capture times (M,) s,
+        positions (M, 3) m and quaternions (M, 4) xyzw, world frame."""
+        vehicles = np.asarray(vehicles, dtype=int)
+        if len(vehicles) == 0:
+            return
+        order = np.argsort(capture_times, kind="stable")
+        vehicles, capture_times = vehicles[order], np.asarray(capture_times, dtype=float)[order]
+        positions, quaternions = np.asarray(positions)[order], np.asarray(quaternions)[order]
+        # Several poses of one vehicle in one call are fused in capture order, one round each.
+        remaining = np.ones(len(vehicles), dtype=bool)
+        while remaining.any():
+            idx = np.flatnonzero(remaining)
+            _, first = np.unique(vehicles[idx], return_index=True)
+            take = idx[first]
+            remaining[take] = False
+            self._fuse_unique(now, vehicles[take], capture_times[take], positions[take],
+                              quaternions[take])
+
+    def _fuse_unique(self, now, veh, tc, z_p, z_q) -> None:
+        c = self.config
+        # History slot nearest to each capture time.
+        valid_t = np.isfinite(self._times)
+        k = np.argmin(np.abs(self._times[None, :] - tc[:, None]) + np.where(valid_t, 0.0, np.inf), axis=1)
+        found = np.abs(self._times[k] - tc) <= 0.5 * self.dt + 1e-9
+        fresh = tc > self.last_capture[veh]
+        gap = tc - self.last_capture[veh]
+        reset = (~self.initialised[veh]) | (gap > c.degraded_after_s)
+        # Too old for the history: usable only as a reset (with the velocity to bring it forward).
+        usable = fresh & (found | reset)
+        self.dropped_old[veh[~usable & fresh]] += 1
+        if not usable.any():
+            return
+        veh, tc, z_p, z_q, k = veh[usable], tc[usable], z_p[usable], z_q[usable], k[usable]
+        found, reset, gap = found[usable], reset[usable], gap[usable]
+        p_then = np.where(found[:, None], self._pbuf[k, veh] + self._offset[veh],
+                          self.position[veh] - self.velocity[veh] * (now - tc)[:, None])
+        r_raw_then = np.where(found[:, None, None], self._rbuf[k, veh], self._r_raw[veh])
+        r_then = self._corr[veh] @ r_raw_then
+        r_meas = quat_to_matrix(z_q)
+        e_p = z_p - p_then
+        e_r = log_so3(r_meas @ np.transpose(r_then, (0, 2, 1)))  # world frame, estimate -> measurement
+
+        step = np.clip(np.where(np.isfinite(gap), gap, c.max_sample_interval_s), 0.0, c.max_sample_interval_s)
+        wn = c.position_bandwidth_rad_s
+        kp = np.minimum(2.0 * c.position_zeta * wn * step, 1.0)[:, None]
+        kv = (wn * wn * step)[:, None]
+        ka = np.minimum(c.attitude_gain_1_s * step, 1.0)[:, None]
+        kp = np.where(reset[:, None], 1.0, kp)
+        kv = np.where(reset[:, None], 0.0, kv)
+        ka = np.where(reset[:, None], 1.0, ka)
+
+        dp = kp * e_p
+        self.position[veh] += dp
+        self._offset[veh] += dp
+        self.velocity[veh] += kv * e_p
+        first = ~self.initialised[veh]
+        self.velocity[veh[first]] = 0.0
+        self._corr[veh] = exp_so3(ka * e_r) @ self._corr[veh]
+        if c.gyro_bias_gain_1_s > 0.0:
+            body_err = np.einsum("nji,nj->ni", r_then, e_r)
+            kb = np.where(reset, 0.0, c.gyro_bias_gain_1_s * step)[:, None]
+            self.gyro_bias[veh] -= kb * body_err
+        self.initialised[veh] = True
+        self.since_gap[veh] = np.where(reset, 1, self.since_gap[veh] + 1)
+        self.last_capture[veh] = tc
+        lat = now - tc
+        self.latency_sum[veh] += lat
+        self.latency_count[veh] += 1
+        self.last_latency[veh] = lat

@@ -1,0 +1,65 @@
+"""The vehicles' inertial sensors: gyroscope and accelerometer readings from the true motion.
+
+:class:`Imu` turns true body rotation, angular velocity and acceleration (world frame) into what a
+MEMS IMU reports in the body frame: rates plus a constant bias plus white noise, and specific
+force ``R^T (a - g)`` plus white noise. Default noise densities are those of the Bosch BMI088
+(datasheet BST-BMI088-DS001: gyro 0.014 deg/s/sqrt(Hz), accelerometer 175 ug/sqrt(Hz)), the IMU of
+Pixhawk 4/6-class autopilots and of the Crazyflie 2.1. Discrete noise per sample is the density
+times ``sqrt(rate)``. The gyro bias is drawn once per vehicle (turn-on residual after the
+autopilot's calibration) and estimated by :mod:`drones.estimator`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drones.config import spec
+from drones.model import GRAVITY
+
+__all__ = ["ImuConfig", "Imu"]
+
+_DEG = np.pi / 180.0
+
+
+@dataclass(frozen=True)
+class ImuConfig:
+    """Noise of the simulated IMU (BMI088-class defaults)."""
+
+    gyro_noise_density: float = field(
+        default=0.014 * _DEG, metadata=spec(ge=0.0, le=0.1, unit="rad/s/sqrt(Hz)"))
+    accel_noise_density: float = field(
+        default=175e-6 * GRAVITY, metadata=spec(ge=0.0, le=1.0, unit="m/s^2/sqrt(Hz)"))
+    gyro_bias_std: float = field(
+        default=0.1 * _DEG, metadata=spec(ge=0.0, le=0.5, unit="rad/s", doc="per-vehicle constant"))
+    accel_bias_std: float = field(default=0.0, metadata=spec(ge=0.0, le=2.0, unit="m/s^2"))
+
+
+class Imu:
+    """IMU of N vehicles sampled every ``dt`` s, with noise from ``rng``."""
+
+    def __init__(self, n: int, dt: float, config: ImuConfig, rng: np.random.Generator) -> None:
+        self.config = config
+        self.rng = rng
+        self.n = int(n)
+        self.gyro_bias = rng.normal(0.0, config.gyro_bias_std, (self.n, 3)) if config.gyro_bias_std else np.zeros((self.n, 3))
+        self.accel_bias = rng.normal(0.0, config.accel_bias_std, (self.n, 3)) if config.accel_bias_std else np.zeros((self.n, 3))
+        rate = 1.0 / dt
+        self._gyro_std = config.gyro_noise_density * np.sqrt(rate)
+        self._accel_std = config.accel_noise_density * np.sqrt(rate)
+        self._g = np.array([0.0, 0.0, -GRAVITY])
+
+    def measure(
+        self, rotation: np.ndarray, omega_world: np.ndarray, accel_world: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Gyro (N, 3) rad/s and accelerometer (N, 3) m/s^2, body frame, from the true
+        rotation (N, 3, 3) body to world, angular velocity and acceleration in the world frame."""
+        rt = np.transpose(rotation, (0, 2, 1))
+        gyro = np.einsum("nij,nj->ni", rt, omega_world) + self.gyro_bias
+        accel = np.einsum("nij,nj->ni", rt, accel_world - self._g) + self.accel_bias
+        if self._gyro_std:
+            gyro += self.rng.normal(0.0, self._gyro_std, gyro.shape)
+        if self._accel_std:
+            accel += self.rng.normal(0.0, self._accel_std, accel.shape)
+        return gyro, accel

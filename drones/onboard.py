@@ -1,0 +1,366 @@
+"""The onboard software of N vehicles: flight modes, estimator, controller and mixer, vectorised.
+
+:class:`Onboard` is what runs on each vehicle's autopilot, for N vehicles of one model at once.
+Every physics step (:meth:`Onboard.step`) it propagates the estimator with the IMU, fuses the
+motion-capture poses that arrived, runs the mode logic, and every ``control_every``-th step runs
+the controller, whose rotor-speed commands are held until the next control step.
+
+Rates: the estimator runs at the physics rate (IMU sample per step); the controller at
+``physics_hz / control_every``. With the default 240 Hz physics and ``control_every = 1`` the
+controller runs at 240 Hz, one decision per physics step: a faster controller cannot act within a
+physics step, because the rotor forces are held constant over it. For 480 Hz control, run the
+physics at 480 Hz (``physics_hz`` of the world).
+
+Modes (``MODE_NAMES``), as a PX4 pilot knows them:
+
+- ``disarmed``: motors off. ``arm`` -> ``idle`` (motors at idle speed on the ground); refused
+  without a fresh motion-capture pose (the estimator is degraded), as PX4 refuses to arm
+  without a position estimate.
+- ``takeoff``: climbs at ``takeoff_speed_m_s`` to the requested altitude above the take-off point,
+  then ``hold`` there. Refused unless ``idle`` and healthy.
+- ``hold``: holds a point. Setpoints that arrive switch a ``hold`` vehicle to ``offboard`` unless
+  the hold was commanded (``hold`` latches until :meth:`Onboard.offboard`).
+- ``offboard``: tracks the latest setpoint (position, velocity, acceleration, yaw). With no
+  setpoint for ``setpoint_timeout_s`` it falls back to ``hold`` (PX4's offboard-loss failsafe).
+- ``land``: descends at ``land_speed_m_s`` holding x, y; when the land detector sees the vehicle
+  still (estimated speed below ``land_detect_speed_m_s`` for ``land_detect_time_s``) it disarms.
+- ``failsafe_hold``: the estimator is degraded (motion capture lost): hold the dead-reckoned
+  position, level; back to the previous mode when poses return. After ``failsafe_land_after_s``
+  degraded it becomes ``failsafe_land`` (a descent like ``land``, which continues even if poses
+  return; the operator can then command ``hold``).
+- ``killed``: motors off at once (emergency stop); ``arm`` again only at rest.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drones.config import spec
+from drones.control import Controller, ControllerConfig
+from drones.estimator import Estimator, EstimatorConfig
+from drones.model import QuadrotorModel
+from drones.motors import thrusts_to_speeds
+from drones.rotations import yaw_of
+
+__all__ = ["OnboardConfig", "Onboard", "MODE_NAMES", "Mode"]
+
+
+class Mode:
+    """Integer codes of the flight modes (index into ``MODE_NAMES``)."""
+
+    DISARMED = 0
+    IDLE = 1
+    TAKEOFF = 2
+    HOLD = 3
+    OFFBOARD = 4
+    LAND = 5
+    FAILSAFE_HOLD = 6
+    FAILSAFE_LAND = 7
+    KILLED = 8
+
+
+MODE_NAMES = ("disarmed", "idle", "takeoff", "hold", "offboard", "land", "failsafe_hold",
+              "failsafe_land", "killed")
+
+_FLYING = np.array([False, False, True, True, True, True, True, True, False])
+_LANDING = np.array([False, False, False, False, False, True, False, True, False])
+
+
+@dataclass(frozen=True)
+class OnboardConfig:
+    """Mode logic of the onboard software (PX4-like defaults)."""
+
+    control_every: int = field(default=1, metadata=spec(ge=1, le=100, doc="physics steps per control step"))
+    takeoff_speed_m_s: float = field(default=0.5, metadata=spec(gt=0.0, le=5.0, unit="m/s"))
+    land_speed_m_s: float = field(default=0.4, metadata=spec(gt=0.0, le=3.0, unit="m/s"))
+    setpoint_timeout_s: float = field(default=1.0, metadata=spec(gt=0.0, le=60.0, unit="s"))
+    failsafe_land_after_s: float = field(default=2.0, metadata=spec(ge=0.0, le=600.0, unit="s"))
+    land_detect_speed_m_s: float = field(default=0.1, metadata=spec(gt=0.0, le=1.0, unit="m/s"))
+    land_detect_time_s: float = field(default=0.5, metadata=spec(gt=0.0, le=10.0, unit="s"))
+    idle_speed_fraction: float = field(
+        default=0.1, metadata=spec(ge=0.0, lt=1.0, doc="armed idle rotor speed / max"))
+    max_takeoff_altitude_m: float = field(default=10.0, metadata=spec(gt=0.0, le=100.0, unit="m"))
+
+
+class Onboard:
+    """Autopilot software of N vehicles of ``model``; physics step ``dt`` s."""
+
+    def __init__(
+        self,
+        model: QuadrotorModel,
+        n: int,
+        dt: float,
+        controller: ControllerConfig | None = None,
+        estimator: EstimatorConfig | None = None,
+        config: OnboardConfig | None = None,
+    ) -> None:
+        self.model = model
+        self.n = int(n)
+        self.dt = float(dt)
+        self.config = config or OnboardConfig()
+        self.estimator = Estimator(n, dt, estimator)
+        self.controller = Controller(model, n, controller)
+        n = self.n
+        self.mode = np.zeros(n, dtype=int)
+        self.prev_mode = np.zeros(n, dtype=int)
+        self.hold_latched = np.zeros(n, dtype=bool)
+        self.hold_point = np.zeros((n, 3))
+        self.hold_yaw = np.zeros(n)
+        self.takeoff_target = np.zeros((n, 3))
+        self.takeoff_ref_z = np.zeros(n)
+        self.takeoff_ref_v = np.zeros(n)
+        self.degraded_since = np.full(n, np.inf)
+        self.still_time = np.zeros(n)
+        self.sp_position = np.zeros((n, 3))
+        self.sp_velocity = np.zeros((n, 3))
+        self.sp_acceleration = np.zeros((n, 3))
+        self.sp_yaw = np.zeros(n)
+        self.sp_time = np.full(n, -np.inf)
+        self.rotor_commands = np.zeros((n, 4))
+        self.time = 0.0
+        self._steps = 0
+        self._idle = self.config.idle_speed_fraction * model.rotor_speed_max_rad_s
+        self._pending: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        self.events: list[tuple[float, int, str, str]] = []  # (time, vehicle, kind, detail)
+
+    # --- status ---
+    @property
+    def armed(self) -> np.ndarray:
+        """(N,) bool: motors powered."""
+        return (self.mode != Mode.DISARMED) & (self.mode != Mode.KILLED)
+
+    @property
+    def in_air(self) -> np.ndarray:
+        """(N,) bool: in a flying mode (take-off to touch-down)."""
+        return _FLYING[self.mode]
+
+    def degraded(self) -> np.ndarray:
+        """(N,) bool: the estimator has no usable motion capture."""
+        return self.estimator.degraded(self.time)
+
+    def mode_names(self) -> tuple[str, ...]:
+        """Mode name of each vehicle."""
+        return tuple(MODE_NAMES[m] for m in self.mode)
+
+    # --- commands (index arrays or boolean masks select vehicles); return {index: reason} ---
+    def _sel(self, which) -> np.ndarray:
+        m = np.zeros(self.n, dtype=bool)
+        if which is None:
+            m[:] = True
+        else:
+            w = np.asarray(which)
+            if w.dtype == bool:
+                m[:] = w
+            else:
+                m[w.astype(int)] = True
+        return m
+
+    def _event(self, i: int, kind: str, detail: str = "") -> None:
+        self.events.append((self.time, int(i), kind, detail))
+
+    def arm(self, which=None) -> dict[int, str]:
+        """Arm the selected vehicles (motors to idle on the ground)."""
+        sel = self._sel(which)
+        refused: dict[int, str] = {}
+        degraded = self.degraded()
+        speed = np.linalg.norm(self.estimator.velocity, axis=1)
+        for i in np.flatnonzero(sel):
+            if self.mode[i] in (Mode.DISARMED, Mode.KILLED):
+                if degraded[i]:
+                    refused[i] = "no fresh motion-capture pose"
+                elif self.mode[i] == Mode.KILLED and speed[i] > 0.2:
+                    refused[i] = "killed and still moving"
+                else:
+                    self.mode[i] = Mode.IDLE
+                    self.controller.reset_integral(np.arange(self.n) == i)
+        return refused
+
+    def takeoff(self, altitude_m: float, which=None) -> dict[int, str]:
+        """Climb to ``altitude_m`` above the present position of each selected vehicle."""
+        sel = self._sel(which)
+        refused: dict[int, str] = {}
+        if not (0.0 < altitude_m <= self.config.max_takeoff_altitude_m):
+            return {int(i): f"altitude {altitude_m} m outside (0, {self.config.max_takeoff_altitude_m}]"
+                    for i in np.flatnonzero(sel)}
+        degraded = self.degraded()
+        for i in np.flatnonzero(sel):
+            if self.mode[i] != Mode.IDLE:
+                refused[i] = ("not armed" if not self.armed[i] else "already in the air")
+            elif degraded[i]:
+                refused[i] = "no fresh motion-capture pose"
+            else:
+                p = self.estimator.position[i]
+                self.takeoff_target[i] = p + np.array([0.0, 0.0, altitude_m])
+                self.takeoff_ref_z[i] = p[2]
+                self.hold_yaw[i] = yaw_of(self.estimator.rotation[i:i + 1])[0]
+                self.hold_latched[i] = False
+                self.mode[i] = Mode.TAKEOFF
+        return refused
+
+    def _hold_here(self, mask: np.ndarray) -> None:
+        self.hold_point[mask] = self.estimator.position[mask]
+        self.hold_yaw[mask] = yaw_of(self.estimator.rotation[mask]) if mask.any() else self.hold_yaw[mask]
+
+    def hold(self, which=None) -> dict[int, str]:
+        """Hold the present (estimated) position; latched until :meth:`offboard`."""
+        sel = self._sel(which) & self.in_air
+        refused = {int(i): "not in the air" for i in np.flatnonzero(self._sel(which) & ~self.in_air)}
+        sel &= self.mode != Mode.FAILSAFE_HOLD
+        self._hold_here(sel)
+        self.mode[sel] = Mode.HOLD
+        self.hold_latched[sel] = True
+        return refused
+
+    def offboard(self, which=None) -> dict[int, str]:
+        """Release a commanded hold: the selected vehicles follow setpoints again."""
+        sel = self._sel(which)
+        self.hold_latched[sel] = False
+        refused = {int(i): "not in the air" for i in np.flatnonzero(sel & ~self.in_air)}
+        return refused
+
+    def land(self, which=None) -> dict[int, str]:
+        """Descend and disarm on touch-down."""
+        sel = self._sel(which)
+        refused = {int(i): "not in the air" for i in np.flatnonzero(sel & ~self.in_air)}
+        go = sel & self.in_air & ~_LANDING[self.mode]
+        self._hold_here(go)
+        self.mode[go] = Mode.LAND
+        self.still_time[go] = 0.0
+        # Armed on the ground: landing means disarming.
+        ground = sel & (self.mode == Mode.IDLE)
+        self.mode[ground] = Mode.DISARMED
+        return refused
+
+    def kill(self, which=None) -> None:
+        """Motors off at once."""
+        sel = self._sel(which)
+        self.mode[sel] = Mode.KILLED
+
+    def set_setpoints(self, vehicles, positions, velocities, accelerations, yaws) -> None:
+        """Setpoints that arrived now (world frame; vehicle indices (M,), arrays (M, 3), (M,))."""
+        v = np.asarray(vehicles, dtype=int)
+        self.sp_position[v] = positions
+        self.sp_velocity[v] = velocities
+        self.sp_acceleration[v] = accelerations
+        self.sp_yaw[v] = yaws
+        self.sp_time[v] = self.time
+
+    def receive_mocap(self, vehicles, capture_times, positions, quaternions) -> None:
+        """Motion-capture poses that arrived (fused at the next :meth:`step`)."""
+        if len(vehicles):
+            self._pending.append((np.asarray(vehicles, dtype=int), np.asarray(capture_times, float),
+                                  np.asarray(positions, float), np.asarray(quaternions, float)))
+
+    # --- the loop ---
+    def step(self, now: float, gyro: np.ndarray, accel: np.ndarray) -> np.ndarray:
+        """One physics step at time ``now``: IMU in, rotor-speed commands (N, 4) rad/s out."""
+        self.time = now
+        est = self.estimator
+        est.predict(now, gyro, accel)
+        if self._pending:
+            pend, self._pending = self._pending, []
+            if len(pend) == 1:
+                est.fuse(now, *pend[0])
+            else:
+                est.fuse(now, *(np.concatenate([p[j] for p in pend]) for j in range(4)))
+        self._modes(now)
+        if self._steps % self.config.control_every == 0:
+            self.rotor_commands = self._control(self.dt * self.config.control_every)
+        self._steps += 1
+        return self.rotor_commands
+
+    def _modes(self, now: float) -> None:
+        c = self.config
+        mode = self.mode
+        est = self.estimator
+        degraded = est.degraded(now)
+        # Motion capture lost while flying (not while landing): hold dead-reckoned position.
+        lose = degraded & np.isin(mode, (Mode.TAKEOFF, Mode.HOLD, Mode.OFFBOARD))
+        if lose.any():
+            self.prev_mode[lose] = mode[lose]
+            self._hold_here(lose)
+            mode[lose] = Mode.FAILSAFE_HOLD
+            self.degraded_since[lose] = now
+            for i in np.flatnonzero(lose):
+                self._event(i, "mocap_lost", "estimator degraded: holding dead-reckoned position")
+        fs = mode == Mode.FAILSAFE_HOLD
+        back = fs & ~degraded
+        if back.any():
+            mode[back] = self.prev_mode[back]
+            self.degraded_since[back] = np.inf
+            for i in np.flatnonzero(back):
+                self._event(i, "mocap_recovered", f"resuming {MODE_NAMES[mode[i]]}")
+        descend = fs & degraded & (now - self.degraded_since >= c.failsafe_land_after_s)
+        if descend.any():
+            mode[descend] = Mode.FAILSAFE_LAND
+            self.still_time[descend] = 0.0
+            for i in np.flatnonzero(descend):
+                self._event(i, "failsafe_land", "motion capture lost too long: descending")
+        # Take-off reference climbs; reached -> hold at the target.
+        tk = mode == Mode.TAKEOFF
+        if tk.any():
+            # Climb at takeoff_speed, slowing at 0.5 m/s^2 towards the target (no overshoot).
+            remaining = np.maximum(self.takeoff_target[tk, 2] - self.takeoff_ref_z[tk], 0.0)
+            self.takeoff_ref_v[tk] = np.minimum(c.takeoff_speed_m_s, np.sqrt(2.0 * 0.5 * remaining))
+            self.takeoff_ref_z[tk] = np.minimum(self.takeoff_ref_z[tk] + self.takeoff_ref_v[tk] * self.dt,
+                                                self.takeoff_target[tk, 2])
+            done = tk & (self.takeoff_ref_z >= self.takeoff_target[:, 2]) & (
+                np.abs(est.position[:, 2] - self.takeoff_target[:, 2]) < 0.03)
+            self.hold_point[done] = self.takeoff_target[done]
+            mode[done] = Mode.HOLD
+        # Setpoints: fresh ones take an unlatched hold to offboard; stale ones end offboard.
+        fresh = now - self.sp_time <= c.setpoint_timeout_s
+        go = (mode == Mode.HOLD) & ~self.hold_latched & fresh
+        mode[go] = Mode.OFFBOARD
+        stale = (mode == Mode.OFFBOARD) & ~fresh
+        if stale.any():
+            self._hold_here(stale)
+            mode[stale] = Mode.HOLD
+            for i in np.flatnonzero(stale):
+                self._event(i, "setpoints_lost", "no setpoint within the timeout: holding")
+        # Land detector.
+        landing = _LANDING[mode]
+        if landing.any():
+            still = np.abs(est.velocity[:, 2]) < c.land_detect_speed_m_s
+            self.still_time = np.where(landing & still, self.still_time + self.dt, 0.0)
+            touched = landing & (self.still_time >= c.land_detect_time_s)
+            mode[touched] = Mode.DISARMED
+            for i in np.flatnonzero(touched):
+                self._event(i, "landed", "touch-down detected: disarmed")
+
+    def _control(self, dt: float) -> np.ndarray:
+        mode = self.mode
+        est = self.estimator
+        flying = _FLYING[mode]
+        cmd = np.zeros((self.n, 4))
+        cmd[mode == Mode.IDLE] = self._idle
+        if not flying.any():
+            self.controller.reset_integral()
+            return cmd
+        p_d = self.hold_point.copy()
+        v_d = np.zeros((self.n, 3))
+        a_d = np.zeros((self.n, 3))
+        yaw_d = self.hold_yaw.copy()
+        weight = np.ones((self.n, 3))
+        off = mode == Mode.OFFBOARD
+        p_d[off] = self.sp_position[off]
+        v_d[off] = self.sp_velocity[off]
+        a_d[off] = self.sp_acceleration[off]
+        yaw_d[off] = self.sp_yaw[off]
+        tk = mode == Mode.TAKEOFF
+        p_d[tk, :2] = self.takeoff_target[tk, :2]
+        p_d[tk, 2] = self.takeoff_ref_z[tk]
+        v_d[tk, 2] = self.takeoff_ref_v[tk]
+        landing = _LANDING[mode]
+        v_d[landing, 2] = -self.config.land_speed_m_s
+        weight[landing, 2] = 0.0
+        integrate = flying & ~landing & (mode != Mode.TAKEOFF)
+        self.controller.reset_integral(~flying)
+        thrusts = self.controller.update(
+            est.position, est.velocity, est.rotation, est.rates, p_d, v_d, a_d, yaw_d, dt,
+            integrate, weight)
+        speeds = thrusts_to_speeds(self.model, thrusts)
+        cmd[flying] = speeds[flying]
+        return cmd

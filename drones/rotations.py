@@ -1,0 +1,115 @@
+"""Rotations, vectorised: quaternions in (x, y, z, w) order, body to world, and SO(3) maps.
+
+All functions take stacks: quaternions (N, 4), rotation matrices (N, 3, 3), vectors (N, 3).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["quat_to_matrix", "matrix_to_quat", "exp_so3", "log_so3", "hat", "yaw_of", "quat_from_yaw"]
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (N, 3, 3) of unit quaternions ``q`` (N, 4) xyzw (normalised here)."""
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    r = np.empty((len(q), 3, 3))
+    r[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    r[:, 0, 1] = 2 * (x * y - z * w)
+    r[:, 0, 2] = 2 * (x * z + y * w)
+    r[:, 1, 0] = 2 * (x * y + z * w)
+    r[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    r[:, 1, 2] = 2 * (y * z - x * w)
+    r[:, 2, 0] = 2 * (x * z - y * w)
+    r[:, 2, 1] = 2 * (y * z + x * w)
+    r[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    return r
+
+
+def matrix_to_quat(r: np.ndarray) -> np.ndarray:
+    """Unit quaternions (N, 4) xyzw with w >= 0 of rotation matrices ``r`` (N, 3, 3)."""
+    n = len(r)
+    q = np.empty((n, 4))
+    tr = r[:, 0, 0] + r[:, 1, 1] + r[:, 2, 2]
+    # Shepperd's method: pick the largest of w, x, y, z to divide by.
+    cands = np.stack([tr, r[:, 0, 0], r[:, 1, 1], r[:, 2, 2]], axis=1)
+    k = np.argmax(cands, axis=1)
+    for case in range(4):
+        m = k == case
+        if not m.any():
+            continue
+        rr = r[m]
+        if case == 0:
+            s = np.sqrt(1.0 + tr[m]) * 2
+            q[m] = np.column_stack([(rr[:, 2, 1] - rr[:, 1, 2]) / s, (rr[:, 0, 2] - rr[:, 2, 0]) / s,
+                                    (rr[:, 1, 0] - rr[:, 0, 1]) / s, 0.25 * s])
+        elif case == 1:
+            s = np.sqrt(1.0 + rr[:, 0, 0] - rr[:, 1, 1] - rr[:, 2, 2]) * 2
+            q[m] = np.column_stack([0.25 * s, (rr[:, 0, 1] + rr[:, 1, 0]) / s,
+                                    (rr[:, 0, 2] + rr[:, 2, 0]) / s, (rr[:, 2, 1] - rr[:, 1, 2]) / s])
+        elif case == 2:
+            s = np.sqrt(1.0 + rr[:, 1, 1] - rr[:, 0, 0] - rr[:, 2, 2]) * 2
+            q[m] = np.column_stack([(rr[:, 0, 1] + rr[:, 1, 0]) / s, 0.25 * s,
+                                    (rr[:, 1, 2] + rr[:, 2, 1]) / s, (rr[:, 0, 2] - rr[:, 2, 0]) / s])
+        else:
+            s = np.sqrt(1.0 + rr[:, 2, 2] - rr[:, 0, 0] - rr[:, 1, 1]) * 2
+            q[m] = np.column_stack([(rr[:, 0, 2] + rr[:, 2, 0]) / s, (rr[:, 1, 2] + rr[:, 2, 1]) / s,
+                                    0.25 * s, (rr[:, 1, 0] - rr[:, 0, 1]) / s])
+    q *= np.where(q[:, 3:4] < 0, -1.0, 1.0)
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def hat(v: np.ndarray) -> np.ndarray:
+    """Skew-symmetric matrices (N, 3, 3) with ``hat(v) @ u == cross(v, u)``."""
+    z = np.zeros(len(v))
+    return np.stack([
+        np.stack([z, -v[:, 2], v[:, 1]], axis=1),
+        np.stack([v[:, 2], z, -v[:, 0]], axis=1),
+        np.stack([-v[:, 1], v[:, 0], z], axis=1),
+    ], axis=1)
+
+
+def exp_so3(phi: np.ndarray) -> np.ndarray:
+    """Rotation matrices (N, 3, 3) of rotation vectors ``phi`` (N, 3) rad (Rodrigues)."""
+    theta = np.linalg.norm(phi, axis=1)
+    small = theta < 1e-8
+    th = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0 - theta**2 / 6.0, np.sin(th) / th)
+    b = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(th)) / th**2)
+    k = hat(phi)
+    eye = np.broadcast_to(np.eye(3), k.shape)
+    return eye + a[:, None, None] * k + b[:, None, None] * (k @ k)
+
+
+def log_so3(r: np.ndarray) -> np.ndarray:
+    """Rotation vectors (N, 3) rad of rotation matrices ``r`` (N, 3, 3) (angle in [0, pi))."""
+    cos = np.clip((r[:, 0, 0] + r[:, 1, 1] + r[:, 2, 2] - 1.0) * 0.5, -1.0, 1.0)
+    theta = np.arccos(cos)
+    vee = np.column_stack([r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]])
+    small = theta < 1e-6
+    sin = np.sin(theta)
+    scale = np.where(small, 0.5 + theta**2 / 12.0, theta / (2.0 * np.where(small, 1.0, sin)))
+    out = scale[:, None] * vee
+    near_pi = theta > np.pi - 1e-3
+    if near_pi.any():
+        # Axis from the symmetric part when sin(theta) vanishes.
+        rr = r[near_pi]
+        diag = np.stack([rr[:, 0, 0], rr[:, 1, 1], rr[:, 2, 2]], axis=1)
+        axis = np.sqrt(np.maximum((diag + 1.0) * 0.5, 0.0))
+        sign = np.sign(vee[near_pi])
+        sign[sign == 0] = 1.0
+        out[near_pi] = axis * sign * theta[near_pi, None]
+    return out
+
+
+def yaw_of(r: np.ndarray) -> np.ndarray:
+    """Yaw (N,) rad of rotation matrices (N, 3, 3): heading of body x in the world x-y plane."""
+    return np.arctan2(r[:, 1, 0], r[:, 0, 0])
+
+
+def quat_from_yaw(yaw: np.ndarray) -> np.ndarray:
+    """Quaternions (N, 4) xyzw of pure yaw rotations ``yaw`` (N,) rad."""
+    yaw = np.asarray(yaw, dtype=float)
+    z = np.zeros_like(yaw)
+    return np.column_stack([z, z, np.sin(yaw / 2), np.cos(yaw / 2)])

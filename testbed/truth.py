@@ -1,0 +1,165 @@
+"""The ground truth of a simulated run: true states, physical contacts, room exits.
+
+:class:`Truth` is filled by :class:`testbed.world.World` as the physics steps, and read by tests
+and reports. It is never handed to the guidance stack (the ground side sees only motion-capture
+samples through the Fleet): keep it that way.
+
+Contacts come from the physics engine as *episodes*: a :class:`ContactEvent` begins on the first
+step two bodies touch and ends when they have been apart for the world's ``contact_release_s``
+(so a resting vehicle's contact points flickering between steps stay one episode). Each carries
+the impact speed (relative speed of the two bodies on the step before the contact) and whether it
+counts as a collision:
+
+- vehicle-vehicle and vehicle-bar contacts always count;
+- a vehicle-floor contact counts only if the vehicle hit the floor faster than the world's
+  ``floor_impact_speed_m_s`` (default 1 m/s). Standing on the floor before take-off (contact at
+  speed 0, present from the first step) and gentle touch-downs (PX4 lands at 0.7 m/s by default)
+  are recorded but are not collisions; a vehicle that falls or is flown into the floor is.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["ContactEvent", "TrueState", "TruthHistory", "Truth", "RoomExit"]
+
+
+@dataclass
+class ContactEvent:
+    """One contact episode between two bodies (names as in the world)."""
+
+    start_time: float  # s, simulated time of the first touching step
+    body_a: str
+    body_b: str
+    kind: str  # "vehicle-vehicle", "vehicle-bar" or "vehicle-floor"
+    impact_speed_m_s: float
+    collision: bool
+    end_time: float | None = None  # s, None while still touching
+    max_normal_force_n: float = 0.0
+    position: tuple[float, float, float] = (0.0, 0.0, 0.0)  # world, m, first contact point
+
+    @property
+    def names(self) -> tuple[str, str]:
+        """The two bodies' names."""
+        return (self.body_a, self.body_b)
+
+
+@dataclass(frozen=True)
+class RoomExit:
+    """A vehicle's centre left the room bounds at ``time`` (s) at ``position`` (m)."""
+
+    time: float
+    vehicle: str
+    position: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class TrueState:
+    """True states of all vehicles at ``time`` (world frame, quaternions xyzw)."""
+
+    time: float
+    positions: np.ndarray  # (N, 3) m
+    quaternions: np.ndarray  # (N, 4)
+    velocities: np.ndarray  # (N, 3) m/s
+    angular_velocities: np.ndarray  # (N, 3) rad/s, world frame
+
+
+@dataclass(frozen=True)
+class TruthHistory:
+    """Recorded true states: ``times`` (K,) and arrays (K, N, ...) like :class:`TrueState`."""
+
+    names: tuple[str, ...]
+    times: np.ndarray
+    positions: np.ndarray
+    quaternions: np.ndarray
+    velocities: np.ndarray
+    angular_velocities: np.ndarray
+
+    def positions_at(self, t: np.ndarray | float) -> np.ndarray:
+        """Positions interpolated linearly at times ``t`` ((M,) -> (M, N, 3); scalar -> (N, 3))."""
+        t_arr = np.atleast_1d(np.asarray(t, dtype=float))
+        k = np.clip(np.searchsorted(self.times, t_arr) - 1, 0, len(self.times) - 2)
+        t0, t1 = self.times[k], self.times[k + 1]
+        w = np.clip((t_arr - t0) / np.where(t1 > t0, t1 - t0, 1.0), 0.0, 1.0)[:, None, None]
+        out = self.positions[k] * (1 - w) + self.positions[k + 1] * w
+        return out[0] if np.ndim(t) == 0 else out
+
+
+@dataclass
+class Truth:
+    """Ground truth of one world: current state, optional history, contacts and room exits.
+
+    ``history_every``: record the state every this many physics steps (0 = no history).
+    """
+
+    names: tuple[str, ...]
+    room_lo: np.ndarray
+    room_hi: np.ndarray
+    history_every: int = 1
+    contacts: list[ContactEvent] = field(default_factory=list)
+    room_exits: list[RoomExit] = field(default_factory=list)
+    min_separation_m: float = float("inf")
+    min_separation_time: float = float("nan")
+    min_separation_pair: tuple[str, str] = ("", "")
+    _state: TrueState | None = None
+    _hist: list[tuple] = field(default_factory=list)
+    _outside: np.ndarray | None = None
+    _count: int = 0
+
+    def record(self, time: float, positions, quaternions, velocities, angular_velocities,
+               in_air: np.ndarray | None = None) -> None:
+        """Called by the world after each physics step with the true states."""
+        self._state = TrueState(time, positions, quaternions, velocities, angular_velocities)
+        outside = np.any((positions < self.room_lo) | (positions > self.room_hi), axis=1)
+        if self._outside is None:
+            self._outside = np.zeros(len(positions), dtype=bool)
+        new = outside & ~self._outside
+        for i in np.flatnonzero(new):
+            self.room_exits.append(RoomExit(time, self.names[i], tuple(positions[i].tolist())))
+        self._outside = outside
+        if self.history_every and self._count % self.history_every == 0:
+            self._hist.append((time, positions.copy(), quaternions.copy(), velocities.copy(),
+                               angular_velocities.copy()))
+            if len(positions) > 1:
+                self._separation(time, positions, in_air)
+        self._count += 1
+
+    def _separation(self, time: float, positions: np.ndarray, in_air) -> None:
+        sel = np.arange(len(positions)) if in_air is None else np.flatnonzero(in_air)
+        if len(sel) < 2:
+            return
+        p = positions[sel]
+        d = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=2)
+        np.fill_diagonal(d, np.inf)
+        k = int(np.argmin(d))
+        i, j = divmod(k, len(sel))
+        if d[i, j] < self.min_separation_m:
+            self.min_separation_m = float(d[i, j])
+            self.min_separation_time = time
+            self.min_separation_pair = (self.names[sel[i]], self.names[sel[j]])
+
+    def state(self) -> TrueState:
+        """The true states after the latest physics step."""
+        if self._state is None:
+            raise RuntimeError("no physics step recorded yet")
+        return self._state
+
+    def history(self) -> TruthHistory:
+        """Everything recorded so far, as arrays (empty if history is off)."""
+        if not self._hist:
+            n = len(self.names)
+            z = np.zeros((0, n, 3))
+            return TruthHistory(self.names, np.zeros(0), z, np.zeros((0, n, 4)), z.copy(), z.copy())
+        cols = list(zip(*self._hist))
+        return TruthHistory(self.names, np.array(cols[0]), np.stack(cols[1]), np.stack(cols[2]),
+                            np.stack(cols[3]), np.stack(cols[4]))
+
+    def collisions(self) -> list[ContactEvent]:
+        """Contact episodes that count as collisions (see the module docstring)."""
+        return [c for c in self.contacts if c.collision]
+
+    def contacts_of(self, name: str) -> list[ContactEvent]:
+        """Contact episodes involving body ``name``."""
+        return [c for c in self.contacts if name in (c.body_a, c.body_b)]

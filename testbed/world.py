@@ -1,0 +1,394 @@
+"""The physical lab in PyBullet: floor, room bounds, wooden bars and N quadrotors, stepped at a
+fixed rate, with contact monitoring.
+
+:class:`World` is built from a :class:`WorldConfig` (room, bars, physics rate, vehicle model,
+vehicles' start poses; an experiment file embeds it as a table) and advanced one physics step at a
+time with the rotor-speed commands of the vehicles (:meth:`World.step`). Per step it
+
+1. advances each vehicle's rotors with their first-order lag and saturation
+   (:class:`drones.motors.Motors`);
+2. applies, for every vehicle, the thrust of each rotor at that rotor's hub (body +z), the rotors'
+   drag torque about body z, and the linear body-frame drag ``-R D R^T v`` at the centre of mass;
+   ``rotor_forces = "wrench"`` applies the same forces as their resultant force and torque at the
+   centre of mass (identical rigid-body motion, fewer calls: faster for big swarms);
+3. steps PyBullet once (no sub-steps), reads the true states, and updates the contact monitor and
+   the :class:`testbed.truth.Truth`.
+
+No PyBullet default is left to bend the physics: linear and angular damping are 0 on every
+vehicle; external forces are re-applied every step (PyBullet clears them after each step); gravity
+is the model's standard gravity; the time step is fixed; ``deterministicOverlappingPairs`` is on.
+Same configuration and the same commands give bit-identical states (PyBullet is deterministic).
+
+Vehicle bodies come from a URDF generated from the :class:`~drones.model.QuadrotorModel` into a
+temporary folder (deleted on :meth:`World.close`): a base link with the model's mass and inertia,
+collision shapes for the central body and the four propeller discs, and visual arms and discs.
+A vehicle's *start position* is where it stands: its lowest point at ``z`` (0 = on the floor), so
+its centre of mass starts ``model.rest_height_m`` higher.
+
+The floor is a thin box whose top is at ``z = 0`` (a box, not a ``GEOM_PLANE``, because PyBullet's
+EGL renderer crashes on planes). Bars are static vertical cylinders or boxes from the floor up.
+Room bounds are not walls: leaving them is recorded by the truth (:class:`~testbed.truth.RoomExit`).
+
+Contacts: see :mod:`testbed.truth` for episodes and what counts as a collision.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal, Sequence
+
+import numpy as np
+import pybullet as p
+
+from drones.config import spec
+from drones.model import GRAVITY, QuadrotorModel, load_vehicle
+from drones.motors import Motors
+from drones.rotations import quat_from_yaw, quat_to_matrix
+from testbed.truth import ContactEvent, Truth
+
+__all__ = ["RoomConfig", "BarConfig", "VehicleStart", "WorldConfig", "World", "vehicle_urdf"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RoomConfig:
+    """The flight volume, world frame (floor at z = 0)."""
+
+    lo_m: tuple[float, float, float] = field(default=(-3.0, -3.0, 0.0), metadata=spec(unit="m"))
+    hi_m: tuple[float, float, float] = field(default=(3.0, 3.0, 3.0), metadata=spec(unit="m"))
+
+    def __post_init__(self) -> None:
+        if not all(h > l for l, h in zip(self.lo_m, self.hi_m)):
+            raise ValueError(f"room hi_m {self.hi_m} must exceed lo_m {self.lo_m} on every axis")
+        if self.lo_m[2] > 0.0:
+            raise ValueError(f"room lo_m z must be <= 0 (the floor is at z = 0), got {self.lo_m[2]}")
+
+
+@dataclass(frozen=True)
+class BarConfig:
+    """A wooden bar: a static vertical cylinder (``radius_m``) or box (``size_m``) on the floor."""
+
+    position_m: tuple[float, float] = field(metadata=spec(unit="m", doc="x, y of the axis"))
+    shape: Literal["cylinder", "box"] = "cylinder"
+    radius_m: float = field(default=0.025, metadata=spec(gt=0.0, le=2.0, unit="m"))
+    size_m: tuple[float, float] = field(default=(0.05, 0.05), metadata=spec(gt=0.0, le=4.0, unit="m"))
+    height_m: float = field(default=2.4, metadata=spec(gt=0.0, le=20.0, unit="m"))
+    name: str = ""
+
+
+@dataclass(frozen=True)
+class VehicleStart:
+    """A vehicle's name and where it stands at the start (lowest point at ``z``; yaw rad)."""
+
+    name: str
+    position_m: tuple[float, float, float] = field(metadata=spec(unit="m"))
+    yaw_rad: float = field(default=0.0, metadata=spec(ge=-7.0, le=7.0, unit="rad"))
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Everything physical about a run (see the module docstring)."""
+
+    vehicle: str = "px4_250"
+    physics_hz: float = field(default=240.0, metadata=spec(ge=60.0, le=5000.0, unit="Hz"))
+    room: RoomConfig = field(default_factory=RoomConfig)
+    bars: tuple[BarConfig, ...] = ()
+    vehicles: tuple[VehicleStart, ...] = ()
+    rotor_forces: Literal["per_rotor", "wrench"] = "per_rotor"
+    floor_impact_speed_m_s: float = field(default=1.0, metadata=spec(ge=0.0, le=20.0, unit="m/s"))
+    contact_release_s: float = field(default=0.05, metadata=spec(ge=0.0, le=5.0, unit="s"))
+    solver_iterations: int = field(default=50, metadata=spec(ge=1, le=1000))
+    friction: float = field(default=0.6, metadata=spec(ge=0.0, le=5.0))
+    history_every: int = field(default=1, metadata=spec(ge=0, le=10000,
+                               doc="truth history every k physics steps (0 = off)"))
+
+    def __post_init__(self) -> None:
+        names = [v.name for v in self.vehicles]
+        if len(set(names)) != len(names):
+            raise ValueError(f"vehicle names must be unique, got {names}")
+
+    @property
+    def dt(self) -> float:
+        """Physics time step, s."""
+        return 1.0 / self.physics_hz
+
+
+def vehicle_urdf(model: QuadrotorModel) -> str:
+    """URDF text of ``model``: one rigid link, inertia at the centre of mass."""
+    ixx, iyy, izz = model.inertia_kg_m2
+    bx, by, bz = model.body_size_m
+    r = model.rotor_positions
+    disc = 0.008
+    parts_col = [f'<collision><origin xyz="0 0 0"/><geometry><box size="{bx} {by} {bz}"/></geometry></collision>']
+    parts_vis = [f'<visual><origin xyz="0 0 0"/><geometry><box size="{bx} {by} {bz}"/></geometry>'
+                 '<material name="body"><color rgba="0.15 0.15 0.18 1"/></material></visual>']
+    for j, (x, y, z) in enumerate(r):
+        parts_col.append(f'<collision><origin xyz="{x} {y} {z}"/><geometry><cylinder radius="{model.prop_radius_m}" '
+                         f'length="{disc}"/></geometry></collision>')
+        colour = "0.85 0.2 0.15 0.9" if x > 0 else "0.2 0.6 0.9 0.9"  # front red, rear blue
+        parts_vis.append(f'<visual><origin xyz="{x} {y} {z}"/><geometry><cylinder radius="{model.prop_radius_m}" '
+                         f'length="{disc}"/></geometry><material name="prop{j}"><color rgba="{colour}"/></material></visual>')
+        length = float(np.hypot(x, y))
+        yaw = float(np.arctan2(y, x))
+        parts_vis.append(f'<visual><origin xyz="{x / 2} {y / 2} {z / 2}" rpy="0 0 {yaw}"/><geometry>'
+                         f'<box size="{length} {0.15 * bz + 0.004} {0.15 * bz + 0.004}"/></geometry>'
+                         '<material name="arm"><color rgba="0.3 0.3 0.3 1"/></material></visual>')
+    return (
+        f'<?xml version="1.0"?>\n<robot name="{model.name}">\n<link name="base">\n'
+        f'<inertial><origin xyz="0 0 0"/><mass value="{model.mass_kg}"/>'
+        f'<inertia ixx="{ixx}" ixy="0" ixz="0" iyy="{iyy}" iyz="0" izz="{izz}"/></inertial>\n'
+        + "\n".join(parts_vis) + "\n" + "\n".join(parts_col) + "\n</link>\n</robot>\n"
+    )
+
+
+class World:
+    """The PyBullet lab (see the module docstring). ``starts`` overrides ``config.vehicles``."""
+
+    def __init__(
+        self,
+        config: WorldConfig,
+        model: QuadrotorModel | None = None,
+        starts: Sequence[VehicleStart] | None = None,
+        client_id: int | None = None,
+    ) -> None:
+        self.config = config
+        self.model = model or load_vehicle(config.vehicle)
+        starts = tuple(starts if starts is not None else config.vehicles)
+        if not starts:
+            raise ValueError("a world needs at least one vehicle (config.vehicles or starts)")
+        names = [s.name for s in starts]
+        if len(set(names)) != len(names):
+            raise ValueError(f"vehicle names must be unique, got {names}")
+        self.names = tuple(names)
+        self.n = len(starts)
+        self.dt = config.dt
+        self.time = 0.0
+        self.steps = 0
+        self._own_client = client_id is None
+        self.client_id = p.connect(p.DIRECT) if client_id is None else client_id
+        self._tmp = Path(tempfile.mkdtemp(prefix="fft_world_"))
+        cid = self.client_id
+        p.resetSimulation(physicsClientId=cid)
+        p.setGravity(0.0, 0.0, -GRAVITY, physicsClientId=cid)
+        p.setPhysicsEngineParameter(fixedTimeStep=self.dt, numSubSteps=0,
+                                    numSolverIterations=config.solver_iterations,
+                                    deterministicOverlappingPairs=1, physicsClientId=cid)
+        self.body_names: dict[int, str] = {}
+        self.body_kinds: dict[int, str] = {}
+        self.floor = self._make_floor()
+        self.bars = [self._make_bar(i, b) for i, b in enumerate(config.bars)]
+        self.bodies = self._make_vehicles(starts)
+        self._body_index = {b: i for i, b in enumerate(self.bodies)}
+        self.motors = Motors(self.model, self.n)
+        self._rotor_pos = [tuple(r) for r in self.model.rotor_positions.tolist()]
+        self._drag = np.asarray(self.model.drag_coefficients_n_s_m, dtype=float)
+        self._spins = np.asarray(self.model.rotor_spins, dtype=float)
+        alloc = self.model.allocation_matrix
+        self._alloc_torque = alloc[1:3]  # (2, 4) rotor thrusts -> Mx, My
+        self.positions = np.zeros((self.n, 3))
+        self.quaternions = np.zeros((self.n, 4))
+        self.velocities = np.zeros((self.n, 3))
+        self.angular_velocities = np.zeros((self.n, 3))
+        self.accelerations = np.zeros((self.n, 3))
+        self._read_states()
+        self.rotations = quat_to_matrix(self.quaternions)
+        room = config.room
+        self.truth = Truth(self.names, np.asarray(room.lo_m, float), np.asarray(room.hi_m, float),
+                           history_every=config.history_every)
+        self._active: dict[tuple[int, int], ContactEvent] = {}
+        self._last_touch: dict[tuple[int, int], float] = {}
+        self._release_steps = config.contact_release_s
+        self.truth.record(self.time, self.positions.copy(), self.quaternions.copy(),
+                          self.velocities.copy(), self.angular_velocities.copy())
+        p.performCollisionDetection(physicsClientId=cid)
+        self._contacts_update(initial=True)
+
+    # --- construction ---
+    def _make_floor(self) -> int:
+        cid = self.client_id
+        lo, hi = np.asarray(self.config.room.lo_m), np.asarray(self.config.room.hi_m)
+        centre = 0.5 * (lo + hi)
+        half = np.maximum(0.5 * (hi - lo) + 5.0, 1.0)
+        ext = [float(half[0]), float(half[1]), 0.05]
+        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=ext, physicsClientId=cid)
+        vis = p.createVisualShape(p.GEOM_BOX, halfExtents=ext, rgbaColor=[0.78, 0.78, 0.75, 1.0],
+                                  physicsClientId=cid)
+        body = p.createMultiBody(0.0, col, vis, basePosition=[float(centre[0]), float(centre[1]), -0.05],
+                                 physicsClientId=cid)
+        p.changeDynamics(body, -1, lateralFriction=self.config.friction, restitution=0.0,
+                         physicsClientId=cid)
+        self.body_names[body] = "floor"
+        self.body_kinds[body] = "floor"
+        return body
+
+    def _make_bar(self, i: int, bar: BarConfig) -> int:
+        cid = self.client_id
+        h = bar.height_m
+        if bar.shape == "cylinder":
+            col = p.createCollisionShape(p.GEOM_CYLINDER, radius=bar.radius_m, height=h, physicsClientId=cid)
+            vis = p.createVisualShape(p.GEOM_CYLINDER, radius=bar.radius_m, length=h,
+                                      rgbaColor=[0.62, 0.45, 0.25, 1.0], physicsClientId=cid)
+        else:
+            ext = [bar.size_m[0] / 2, bar.size_m[1] / 2, h / 2]
+            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=ext, physicsClientId=cid)
+            vis = p.createVisualShape(p.GEOM_BOX, halfExtents=ext, rgbaColor=[0.62, 0.45, 0.25, 1.0],
+                                      physicsClientId=cid)
+        x, y = bar.position_m
+        body = p.createMultiBody(0.0, col, vis, basePosition=[x, y, h / 2], physicsClientId=cid)
+        name = bar.name or f"bar{i}"
+        if name in self.body_names.values():
+            raise ValueError(f"duplicate body name {name!r}")
+        self.body_names[body] = name
+        self.body_kinds[body] = "bar"
+        return body
+
+    def _make_vehicles(self, starts: Sequence[VehicleStart]) -> list[int]:
+        cid = self.client_id
+        path = self._tmp / f"{self.model.name}.urdf"
+        path.write_text(vehicle_urdf(self.model))
+        quats = quat_from_yaw(np.array([s.yaw_rad for s in starts]))
+        bodies = []
+        for s, q in zip(starts, quats):
+            if s.name in self.body_names.values():
+                raise ValueError(f"vehicle name {s.name!r} is already a body of the world")
+            pos = [s.position_m[0], s.position_m[1], s.position_m[2] + self.model.rest_height_m]
+            body = p.loadURDF(str(path), basePosition=pos, baseOrientation=q.tolist(),
+                              flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=cid)
+            p.changeDynamics(body, -1, linearDamping=0.0, angularDamping=0.0,
+                             lateralFriction=self.config.friction, restitution=0.0,
+                             physicsClientId=cid)
+            self.body_names[body] = s.name
+            self.body_kinds[body] = "vehicle"
+            bodies.append(body)
+        return bodies
+
+    # --- stepping ---
+    def _read_states(self) -> None:
+        cid = self.client_id
+        get_pose = p.getBasePositionAndOrientation
+        get_vel = p.getBaseVelocity
+        poses = [get_pose(b, physicsClientId=cid) for b in self.bodies]
+        vels = [get_vel(b, physicsClientId=cid) for b in self.bodies]
+        self.positions = np.array([q[0] for q in poses])
+        self.quaternions = np.array([q[1] for q in poses])
+        self.velocities = np.array([v[0] for v in vels])
+        self.angular_velocities = np.array([v[1] for v in vels])
+
+    def step(self, rotor_commands: np.ndarray, powered: np.ndarray | None = None) -> None:
+        """Advance one physics step with rotor-speed commands (N, 4) rad/s held over the step.
+
+        ``powered`` (N,) bool: unpowered vehicles' rotors spin down (disarmed, killed).
+        """
+        cid = self.client_id
+        dt = self.dt
+        speeds = self.motors.step(rotor_commands, dt, powered)
+        sq = speeds * speeds
+        thrusts = self.model.thrust_coefficient * sq  # (N, 4)
+        yaw_torque = -(self.model.torque_coefficient * sq) @ self._spins  # (N,)
+        R = self.rotations
+        v = self.velocities
+        v_body = np.einsum("nji,nj->ni", R, v)
+        drag_world = np.einsum("nij,nj->ni", R, -self._drag * v_body)
+        apply_force = p.applyExternalForce
+        apply_torque = p.applyExternalTorque
+        world_frame = p.WORLD_FRAME
+        pos = self.positions.tolist()
+        if self.config.rotor_forces == "per_rotor":
+            link_frame = p.LINK_FRAME
+            rp = self._rotor_pos
+            th = thrusts.tolist()
+            dw = drag_world.tolist()
+            tq = (R[:, :, 2] * yaw_torque[:, None]).tolist()
+            for i, b in enumerate(self.bodies):
+                ti = th[i]
+                for j in range(4):
+                    apply_force(b, -1, (0.0, 0.0, ti[j]), rp[j], link_frame, physicsClientId=cid)
+                apply_force(b, -1, dw[i], pos[i], world_frame, physicsClientId=cid)
+                apply_torque(b, -1, tq[i], world_frame, physicsClientId=cid)
+        else:
+            total = thrusts.sum(axis=1)
+            force = (R[:, :, 2] * total[:, None] + drag_world).tolist()
+            mxy = thrusts @ self._alloc_torque.T  # (N, 2)
+            torque_body = np.column_stack([mxy, yaw_torque])
+            torque = np.einsum("nij,nj->ni", R, torque_body).tolist()
+            for i, b in enumerate(self.bodies):
+                apply_force(b, -1, force[i], pos[i], world_frame, physicsClientId=cid)
+                apply_torque(b, -1, torque[i], world_frame, physicsClientId=cid)
+        prev_v = self.velocities
+        p.stepSimulation(physicsClientId=cid)
+        self.steps += 1
+        self.time = self.steps * dt
+        self._prev_velocities = prev_v
+        self._read_states()
+        self.accelerations = (self.velocities - prev_v) / dt
+        self.rotations = quat_to_matrix(self.quaternions)
+        self.truth.record(self.time, self.positions, self.quaternions, self.velocities,
+                          self.angular_velocities, in_air=self.positions[:, 2] > self.model.rest_height_m + 0.05)
+        self._contacts_update()
+
+    # --- contacts ---
+    def _contacts_update(self, initial: bool = False) -> None:
+        cid = self.client_id
+        touching: dict[tuple[int, int], tuple[float, tuple]] = {}
+        for c in p.getContactPoints(physicsClientId=cid):
+            if c[8] > 1e-4:  # separation distance: a point of the manifold, not yet touching
+                continue
+            a, b = c[1], c[2]
+            key = (a, b) if a < b else (b, a)
+            force = c[9]
+            prev = touching.get(key)
+            if prev is None or force > prev[0]:
+                touching[key] = (max(force, prev[0]) if prev else force, c[5])
+        t = self.time
+        for key, (force, point) in touching.items():
+            self._last_touch[key] = t
+            ev = self._active.get(key)
+            if ev is None:
+                ev = self._new_episode(key, point, initial)
+                if ev is None:
+                    continue
+                self._active[key] = ev
+                self.truth.contacts.append(ev)
+                if ev.collision:
+                    log.info("collision %s-%s at t=%.3f s, %.2f m/s", ev.body_a, ev.body_b, t,
+                             ev.impact_speed_m_s)
+            ev.max_normal_force_n = max(ev.max_normal_force_n, float(force))
+        for key in [k for k in self._active if k not in touching]:
+            if t - self._last_touch[key] >= self._release_steps:
+                ev = self._active.pop(key)
+                ev.end_time = self._last_touch[key]
+
+    def _new_episode(self, key: tuple[int, int], point, initial: bool) -> ContactEvent | None:
+        a, b = key
+        ka, kb = self.body_kinds.get(a), self.body_kinds.get(b)
+        if ka != "vehicle" and kb != "vehicle":
+            return None  # bar standing on the floor
+        if ka != "vehicle":
+            a, b, ka, kb = b, a, kb, ka
+        prev_v = getattr(self, "_prev_velocities", self.velocities)
+        va = prev_v[self._body_index[a]]
+        vb = prev_v[self._body_index[b]] if kb == "vehicle" else np.zeros(3)
+        speed = 0.0 if initial else float(np.linalg.norm(va - vb))
+        kind = f"vehicle-{kb}"
+        collision = kb != "floor" or speed > self.config.floor_impact_speed_m_s
+        return ContactEvent(start_time=self.time, body_a=self.body_names[a], body_b=self.body_names[b],
+                            kind=kind, impact_speed_m_s=speed, collision=collision,
+                            position=tuple(float(x) for x in point))
+
+    def close(self) -> None:
+        """Disconnect the physics client (if the world made it) and delete the temporary URDF."""
+        if self._own_client and self.client_id is not None and p.isConnected(physicsClientId=self.client_id):
+            p.disconnect(physicsClientId=self.client_id)
+        self.client_id = None if self._own_client else self.client_id
+        shutil.rmtree(self._tmp, ignore_errors=True)
+
+    def __enter__(self) -> "World":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
