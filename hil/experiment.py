@@ -1,0 +1,435 @@
+"""The ground station's run loop, written once against :class:`hil.interface.Fleet`.
+
+One loop for every backend: read the motion-capture poses; at each PSG iteration draw the
+target bins; plan and re-plan with MPC-SCP from the measured states; stream setpoints at a fixed
+rate; log everything as it goes; stop on completion, on a safety event or on Ctrl-C, cleanly
+(the vehicles land and the outputs are written in every case).
+
+The loop sees only what a real ground computer sees (poses through the fleet). Numbers that need
+the truth (true separation, tracking error, physics contacts) come from an optional ``truth``
+object that only simulated backends provide (:class:`TruthProbe`).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Protocol, Sequence
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from guidance.bins import BinGrid
+from guidance.markov import hellinger_distance
+from guidance.mpc import MpcScp
+from guidance.psg import psg_step
+from guidance.scp import Target, plan as scp_plan
+from guidance.trajectory import Trajectory, sample_many
+from hil.experiment_config import Experiment, formation_vector
+from hil.bag import BagRecorder, InfeasibleEvent
+from hil.interface import Fleet, FleetError, SafetyEvent, SetpointBatch
+
+__all__ = ["NEAR_MISS_FACTORS", "RunLog", "RunStopped", "TruthProbe", "run_experiment"]
+
+log = logging.getLogger(__name__)
+
+NEAR_MISS_FACTORS = (1.0, 1.01, 1.1, 2.0)  # the paper's Fig. 3 thresholds, times Rcol
+
+
+class RunStopped(Exception):
+    """The run was stopped before completion (safety event or operator)."""
+
+
+class TruthProbe(Protocol):
+    """Ground truth of a simulated run, for reports only (never fed to guidance)."""
+
+    def positions(self) -> np.ndarray:
+        """(N, 3) true positions now, m, world frame, fleet order."""
+        ...
+
+    def quaternions(self) -> np.ndarray:
+        """(N, 4) true attitudes now, xyzw, body to world."""
+        ...
+
+    def contacts(self) -> list[dict]:
+        """Physics contacts so far: dicts with ``time`` s and ``bodies`` (two names)."""
+        ...
+
+
+@dataclass
+class RunLog:
+    """Everything the report needs, accumulated as the run goes (flat per tick)."""
+
+    names: tuple[str, ...]
+    rcol: float
+    bars_xy: np.ndarray
+    times: list[float] = field(default_factory=list)
+    setpoints: list[np.ndarray] = field(default_factory=list)  # (N, 3) per tick
+    measured: list[np.ndarray] = field(default_factory=list)  # (N, 3) mocap per tick
+    true: list[np.ndarray] = field(default_factory=list)  # (N, 3) truth per tick (sim only)
+    active: list[np.ndarray] = field(default_factory=list)  # (N,) bool per tick
+    hellinger: list[float] = field(default_factory=list)
+    transitions: list[int] = field(default_factory=list)
+    bin_counts: list[np.ndarray] = field(default_factory=list)
+    near_misses: list[list[int]] = field(default_factory=list)
+    iteration_ends: list[float] = field(default_factory=list)
+    infeasible_events: list[dict] = field(default_factory=list)
+    safety_events: list[dict] = field(default_factory=list)
+    replans: list[dict] = field(default_factory=list)  # time, agent 0 position and plan
+    missed_deadlines: int = 0
+    replan_count: int = 0
+    replan_wall_s: list[float] = field(default_factory=list)
+    _iteration_min: np.ndarray | None = None
+
+    def iteration_start(self) -> None:
+        self._iteration_min = np.full(len(self.names), np.inf)
+
+    def observe_positions(self, positions: np.ndarray, active: np.ndarray) -> None:
+        """Update the per-agent closest approach of this PSG iteration (for Fig. 3)."""
+        if self._iteration_min is None:
+            self.iteration_start()
+        idx = np.flatnonzero(active & np.all(np.isfinite(positions), axis=1))
+        if len(idx) < 2:
+            return
+        d, _ = cKDTree(positions[idx]).query(positions[idx], k=2)
+        self._iteration_min[idx] = np.minimum(self._iteration_min[idx], d[:, 1])
+
+    def iteration_end(self, t: float) -> None:
+        m = self._iteration_min if self._iteration_min is not None else np.full(len(self.names), np.inf)
+        self.near_misses.append([int(np.sum(m < f * self.rcol)) for f in NEAR_MISS_FACTORS])
+        self.iteration_ends.append(t)
+        self.iteration_start()
+
+
+class _MocapState:
+    """Measured positions and velocities from motion-capture samples (finite differences,
+    low-passed), predicted forward to the present to make up for the latency."""
+
+    def __init__(self, n: int, smoothing: float = 0.5) -> None:
+        self.p = np.full((n, 3), np.nan)
+        self.v = np.zeros((n, 3))
+        self.t = np.full(n, -np.inf)
+        self._a = smoothing
+
+    def update(self, positions: np.ndarray, capture_times: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        """Take a snapshot; return the rows that carry a new sample."""
+        new = valid & (capture_times > self.t)
+        seen = new & np.isfinite(self.t)
+        if seen.any():
+            dt = (capture_times[seen] - self.t[seen])[:, None]
+            v = (positions[seen] - self.p[seen]) / np.maximum(dt, 1e-4)
+            self.v[seen] = self._a * self.v[seen] + (1.0 - self._a) * v
+        self.p[new] = positions[new]
+        self.t[new] = capture_times[new]
+        return np.flatnonzero(new)
+
+    def state(self, now: float) -> np.ndarray:
+        """(N, 6) position and velocity predicted to ``now`` (at most 0.1 s ahead)."""
+        lead = np.clip(now - self.t, 0.0, 0.1)[:, None]
+        lead[~np.isfinite(lead)] = 0.0
+        return np.hstack([self.p + self.v * lead, self.v])
+
+
+class _Run:
+    def __init__(self, exp: Experiment, fleet: Fleet, truth: TruthProbe | None,
+                 recorder: BagRecorder | None, frame_hook: Callable[[float, bool], None] | None,
+                 progress: Callable[[float, str], None] | None, stop: Callable[[], bool]) -> None:
+        self.exp = exp
+        self.fleet = fleet
+        self.clock = fleet.clock
+        self.truth = truth
+        self.rec = recorder
+        self.frame_hook = frame_hook
+        self.progress = progress
+        self.stop = stop
+        self.names = fleet.names
+        n = len(self.names)
+        self.rng = np.random.default_rng(exp.seed)
+        self.mocap = _MocapState(n)
+        self.active = np.ones(n, dtype=bool)
+        self.yaws = exp.start_yaws()
+        self.log = RunLog(self.names, exp.planner.rcol, exp.room.bars_xy)
+        self.period = 1.0 / exp.setpoint_rate_hz
+        self.trajectories: list[Trajectory] | None = None
+        self.hold_positions: np.ndarray | None = None
+        self.t0 = self.clock.now()
+        self.mpc = MpcScp(exp.planner, exp.mpc)
+
+    # ------------------------------------------------------------------ ticking
+    def _read(self) -> None:
+        snap = self.fleet.poses()
+        rows = self.mocap.update(snap.positions, snap.capture_times, snap.valid)
+        if self.rec is not None and len(rows):
+            self.rec.record_mocap(snap)
+        for ev in self.fleet.events():
+            self._event(ev)
+
+    def _event(self, ev: SafetyEvent) -> None:
+        entry = {"time": ev.time, "vehicle": ev.vehicle, "kind": ev.kind, "detail": ev.detail}
+        self.log.safety_events.append(entry)
+        log.warning("safety event at %.2f s: %s %s %s", ev.time, ev.vehicle, ev.kind, ev.detail)
+        if self.rec is not None:
+            self.rec.record_event(ev)
+        if ev.kind in ("link_lost", "vehicle_lost"):
+            i = self.names.index(ev.vehicle) if ev.vehicle in self.names else None
+            if i is not None and self.active[i]:
+                self.active[i] = False
+                others = tuple(nm for j, nm in enumerate(self.names) if self.active[j])
+                if others:
+                    self.fleet.hold(others)
+                raise RunStopped(f"{ev.vehicle} lost: the others hold")
+
+    def _wait(self, condition: Callable[[], bool], timeout: float, what: str) -> None:
+        deadline = self.clock.now() + timeout
+        while not condition():
+            if self.stop():
+                raise KeyboardInterrupt
+            if self.clock.now() > deadline:
+                raise RunStopped(f"timed out after {timeout:.1f} s waiting for {what}")
+            self.clock.sleep(0.05)
+            self._read()
+
+    def _sample(self, t: float) -> SetpointBatch:
+        if self.trajectories is not None:
+            p, v, a = sample_many(self.trajectories, t)
+        else:
+            p = self.hold_positions
+            v = np.zeros_like(p)
+            a = np.zeros_like(p)
+        return SetpointBatch(p, v, a, self.yaws, mask=self.active.copy())
+
+    def _tick(self, t: float) -> None:
+        batch = self._sample(t)
+        self.fleet.send_setpoints(batch)
+        self._read()
+        if self.rec is not None:
+            self.rec.record_setpoints(t, self.names, batch)
+        self.log.times.append(t)
+        self.log.setpoints.append(batch.positions.copy())
+        self.log.measured.append(self.mocap.p.copy())
+        self.log.active.append(self.active.copy())
+        observed = self.mocap.p
+        if self.truth is not None:
+            tp = np.asarray(self.truth.positions(), dtype=float)
+            self.log.true.append(tp.copy())
+            observed = tp
+            if self.rec is not None:
+                self.rec.record_truth(t, tp, np.asarray(self.truth.quaternions(), dtype=float))
+        self.log.observe_positions(observed, self.active)
+        if self.frame_hook is not None:
+            self.frame_hook(t, False)
+
+    def _fly(self, duration: float, replan: Callable[[float], None] | None,
+             replan_period: float, label: str) -> None:
+        """Stream setpoints for ``duration`` s, calling ``replan(t)`` every ``replan_period``."""
+        t_start = self.clock.now()
+        t_end = t_start + duration
+        next_replan = t_start + replan_period
+        k = 0
+        while True:
+            t = self.clock.now()
+            if t >= t_end - 1e-9:
+                break
+            if self.stop():
+                raise KeyboardInterrupt
+            if t - self.t0 > self.exp.time_limit_s:
+                raise RunStopped(f"time limit {self.exp.time_limit_s} s reached")
+            if replan is not None and t >= next_replan - 1e-9:
+                wall = time.perf_counter()
+                replan(t)
+                spent = time.perf_counter() - wall
+                self.log.replan_wall_s.append(spent)
+                late = self.clock.now() - t
+                if late > replan_period:
+                    self.log.missed_deadlines += 1
+                next_replan += replan_period
+                t = self.clock.now()
+            self._tick(t)
+            if self.progress is not None and k % max(1, int(round(1.0 / self.period))) == 0:
+                self.progress(t - self.t0, label)
+            k += 1
+            self.clock.sleep_until(t_start + k * self.period)
+
+    # ------------------------------------------------------------------ planning
+    def _record_plans(self, t: float, trajs: list[Trajectory]) -> None:
+        if self.rec is not None:
+            for i, tr in enumerate(trajs):
+                if self.active[i]:
+                    self.rec.record_plan(t, self.names[i], tr)
+        self.log.replans.append({
+            "time": t,
+            "position": self.mocap.p[0].copy(),
+            "plan": np.asarray(trajs[0].positions).copy(),
+        })
+
+    def _note_events(self, events) -> None:
+        for ev in events:
+            entry = {"time": float(getattr(ev, "time", math.nan)),
+                     "agent": self.names[int(ev.agent)] if int(ev.agent) < len(self.names) else str(ev.agent),
+                     "kind": str(getattr(ev, "kind", "")),
+                     "detail": str(getattr(ev, "detail", ""))}
+            self.log.infeasible_events.append(entry)
+            if self.rec is not None:
+                self.rec.record_event(InfeasibleEvent(entry["time"], entry["agent"], self.exp.mode,
+                                                      entry["kind"], entry["detail"]))
+
+    def _targets_points(self, goals: np.ndarray) -> list[Target]:
+        tol = self.exp.vehicles.goal_tolerance_m
+        return [Target.point(g, tol) for g in goals]
+
+    def _replan(self, t: float, targets: list) -> None:
+        state = self.mocap.state(t)
+        trajs, events = self.mpc.replan(t, state, targets, self.exp.room.bars_xy, active=self.active)
+        self.log.replan_count += 1
+        self._note_events(events)
+        self.trajectories = trajs
+        self._record_plans(t, trajs)
+
+    # ------------------------------------------------------------------ phases
+    def prepare(self) -> None:
+        self._read()
+        self._wait(lambda: bool(np.all(np.isfinite(self.mocap.p))), 5.0, "motion capture of every vehicle")
+        self.fleet.arm()
+        self.fleet.takeoff(self.exp.altitude_m)
+        floor = self.exp.room.lower_m[2]
+        target_z = floor + self.exp.altitude_m
+
+        def airborne() -> bool:
+            z = self.mocap.p[:, 2]
+            return bool(np.all(np.abs(z[self.active] - target_z) < 0.1))
+
+        self._wait(airborne, self.exp.takeoff_timeout_s, "take-off of every vehicle")
+        self.hold_positions = self.mocap.p.copy()
+        self.hold_positions[:, 2] = target_z
+        self.log.iteration_start()
+
+    def fly_scp(self) -> None:
+        goals = np.array(self.exp.vehicles.goals_m, dtype=float)
+        t = self.clock.now()
+        state = self.mocap.state(t)
+        result = scp_plan(state, self._targets_points(goals), self.exp.room.bars_xy,
+                          self.exp.planner, t0=t)
+        self._note_events(result.events)
+        self.log.replan_count += 1
+        self.trajectories = list(result.trajectories)
+        self._record_plans(t, self.trajectories)
+        duration = max(tr.times[-1] for tr in self.trajectories) - t
+        self._fly(duration + self.exp.settle_s, None, math.inf, "scp")
+        self.log.iteration_end(self.clock.now())
+
+    def fly_mpc(self) -> None:
+        goals = np.array(self.exp.vehicles.goals_m, dtype=float)
+        targets = self._targets_points(goals)
+        self._replan(self.clock.now(), targets)
+        duration = self.exp.planner.steps * self.exp.planner.dt
+        self._fly(duration + self.exp.settle_s, lambda t: self._replan(t, targets),
+                  self.exp.mpc.replan_period_s, "mpc-scp")
+        self.log.iteration_end(self.clock.now())
+
+    def fly_psg(self) -> None:
+        psg = self.exp.psg
+        grid: BinGrid = psg.grid
+        distances = grid.step_distances()
+        pi = formation_vector(psg.formation, grid)
+        changes = {c.iteration: c.formation for c in psg.changes}
+        damage = {d.iteration: d for d in psg.damage}
+        duration = self.exp.planner.steps * self.exp.planner.dt
+        for it in range(1, psg.iterations + 1):
+            if it in changes:
+                pi = formation_vector(changes[it], grid)
+            t = self.clock.now()
+            current = grid.bin_of(self.mocap.p)
+            if it in damage:
+                self._damage(damage[it], current)
+            idx = np.flatnonzero(self.active)
+            cur_active = current[idx]
+            targets_active, _ = psg_step(cur_active, pi, distances, self.rng)
+            targets = np.full(len(self.names), -1)
+            targets[idx] = targets_active
+            f = np.bincount(cur_active[cur_active >= 0], minlength=grid.n_bins) / max(1, len(idx))
+            xi = float(hellinger_distance(pi, f))
+            if self.rec is not None:
+                self.rec.record_psg(t, it, xi, current, targets)
+            boxes = [Target.box(*grid.box(int(b))) if b >= 0 else Target.point(self.mocap.p[i], 0.05)
+                     for i, b in enumerate(targets)]
+            self._replan(t, boxes)
+            self._fly(duration + self.exp.settle_s, lambda tt: self._replan(tt, boxes),
+                      self.exp.mpc.replan_period_s, f"PSG iteration {it}/{psg.iterations}")
+            end_bins = grid.bin_of(self.mocap.p[idx])
+            counts = np.bincount(end_bins[end_bins >= 0], minlength=grid.n_bins)
+            self.log.bin_counts.append(counts)
+            self.log.transitions.append(int(np.sum(end_bins != cur_active)))
+            self.log.hellinger.append(float(hellinger_distance(pi, counts / max(1, len(idx)))))
+            self.log.iteration_end(self.clock.now())
+            if self.frame_hook is not None:
+                self.frame_hook(self.clock.now(), True)
+            log.info("PSG iteration %d: Hellinger %.3f, %d transitions", it,
+                     self.log.hellinger[-1], self.log.transitions[-1])
+
+    def _damage(self, d, current: np.ndarray) -> None:
+        hit = np.isin(current, d.bins) | np.isin(np.arange(len(self.names)), d.agents)
+        hit &= self.active
+        names = tuple(self.names[i] for i in np.flatnonzero(hit))
+        if not names:
+            return
+        t = self.clock.now()
+        self._event(SafetyEvent(t, ",".join(names), "damage", f"{d.mode} {len(names)} agents"))
+        if d.mode == "remove":
+            self.active[hit] = False
+            self.fleet.land(names)
+
+    def finish(self) -> None:
+        """Land every vehicle and wait (bounded) for it."""
+        try:
+            self.fleet.land()
+        except FleetError as exc:
+            log.error("landing command failed: %s", exc)
+        deadline = self.clock.now() + 20.0
+        while self.clock.now() < deadline:
+            st = self.fleet.status()
+            if not any(s.in_air for s in st):
+                break
+            self.clock.sleep(0.1)
+            self._read()
+
+
+@dataclass
+class RunResult:
+    """How a run ended and what it logged."""
+
+    log: RunLog
+    ended_by: str  # "completed", "safety", "interrupted", "error"
+    reason: str
+    duration_s: float
+    contacts: list[dict]
+
+
+def run_experiment(exp: Experiment, fleet: Fleet, truth: TruthProbe | None = None,
+                   recorder: BagRecorder | None = None,
+                   frame_hook: Callable[[float, bool], None] | None = None,
+                   progress: Callable[[float, str], None] | None = None,
+                   stop: Callable[[], bool] = lambda: False) -> RunResult:
+    """Fly ``exp`` on ``fleet``; always ends with the vehicles landed (or landing)."""
+    run = _Run(exp, fleet, truth, recorder, frame_hook, progress, stop)
+    ended_by, reason = "completed", ""
+    try:
+        run.prepare()
+        {"scp": run.fly_scp, "mpc_scp": run.fly_mpc, "psg_mpc": run.fly_psg}[exp.mode]()
+    except RunStopped as exc:
+        ended_by, reason = "safety", str(exc)
+        log.warning("run stopped: %s", exc)
+    except KeyboardInterrupt:
+        ended_by, reason = "interrupted", "operator interrupt"
+        log.warning("run interrupted by the operator; landing")
+    except FleetError as exc:
+        ended_by, reason = "safety", str(exc)
+        log.error("fleet refused: %s", exc)
+    finally:
+        try:
+            run.finish()
+        except Exception:  # landing must not mask the first error
+            log.exception("landing failed")
+    contacts = list(truth.contacts()) if truth is not None else []
+    return RunResult(run.log, ended_by, reason, run.clock.now() - run.t0, contacts)

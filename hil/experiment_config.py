@@ -1,0 +1,307 @@
+"""An experiment described in one TOML file (``data/experiments/*.toml``), loaded and validated.
+
+Every parameter is named with its unit (``_m``, ``_s``, ``_hz``, ``_rad``, ...). The sections,
+each a frozen dataclass of the module that uses it:
+
+- top level: ``name``, ``description``, ``mode`` (``"scp"``, ``"mpc_scp"`` or ``"psg_mpc"``),
+  ``seed``, ``altitude_m``, ``setpoint_rate_hz``, ``settle_s``, ``time_limit_s``;
+- ``[room]`` bounds and ``[[room.bars]]`` (the wooden bars);
+- ``[vehicles]`` model, names, start positions (or a random start), goals, MAVSDK URLs;
+- ``[vicon]`` (:class:`testbed.vicon.ViconConfig`), ``[radio]`` (:class:`testbed.radio.RadioConfig`);
+- ``[planner]`` (:class:`guidance.scp.ScpSettings`) and ``[mpc]`` (:class:`guidance.mpc.MpcSettings`);
+- ``[psg]``: bins (:class:`guidance.bins.BinGrid`), formation, iterations, schedule of
+  formation changes and damage (:class:`guidance.psg.Damage`), estimate settings;
+- ``[outputs]``: camera, time-lapse and video settings.
+
+Mistakes (unknown key, missing key, wrong type, value out of range, inconsistent sections) raise
+:class:`drones.config.ConfigError` naming the file, the dotted key and what is allowed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from drones.config import ConfigError, data_path, from_table, load_toml, spec
+from guidance.bins import BinGrid
+from guidance.mpc import MpcSettings
+from guidance.psg import Damage, PsgSettings
+from guidance.scp import ScpSettings
+from testbed.camera import CameraConfig
+from testbed.radio import RadioConfig
+from testbed.vicon import ViconConfig
+
+__all__ = [
+    "BarConfig",
+    "Experiment",
+    "FormationChange",
+    "OutputsConfig",
+    "PsgSection",
+    "RoomConfig",
+    "VehiclesConfig",
+    "experiment_path",
+    "list_experiments",
+    "load_experiment",
+    "DEFAULT_EXPERIMENT",
+]
+
+DEFAULT_EXPERIMENT = "c_psg_mpc_quadrants"
+
+
+@dataclass(frozen=True)
+class BarConfig:
+    """A vertical wooden bar standing on the floor at (x, y), world frame."""
+
+    x_m: float = field(metadata=spec(ge=-1000.0, le=1000.0, unit="m"))
+    y_m: float = field(metadata=spec(ge=-1000.0, le=1000.0, unit="m"))
+    half_width_m: float = field(default=0.025, metadata=spec(gt=0.0, le=1.0, unit="m"))
+    height_m: float = field(default=2.5, metadata=spec(gt=0.0, le=20.0, unit="m"))
+    shape: Literal["box", "cylinder"] = "box"
+
+
+@dataclass(frozen=True)
+class RoomConfig:
+    """The flight room: an axis-aligned box, floor at ``lower_m[2]`` (world frame, z up)."""
+
+    lower_m: tuple[float, float, float] = field(
+        default=(-3.0, -3.0, 0.0), metadata=spec(ge=-1000.0, le=1000.0, unit="m"))
+    upper_m: tuple[float, float, float] = field(
+        default=(3.0, 3.0, 3.0), metadata=spec(ge=-1000.0, le=1000.0, unit="m"))
+    bars: tuple[BarConfig, ...] = ()
+
+    def __post_init__(self) -> None:
+        lo, hi = np.array(self.lower_m), np.array(self.upper_m)
+        if not np.all(hi > lo):
+            raise ValueError(f"upper_m {self.upper_m} must exceed lower_m {self.lower_m} on every axis")
+        for i, bar in enumerate(self.bars):
+            if not (lo[0] < bar.x_m < hi[0] and lo[1] < bar.y_m < hi[1]):
+                raise ValueError(f"bars[{i}] at ({bar.x_m}, {bar.y_m}) is outside the room")
+
+    @property
+    def bars_xy(self) -> np.ndarray:
+        """(M, 2) bar axes, m."""
+        return np.array([[b.x_m, b.y_m] for b in self.bars], dtype=float).reshape(-1, 2)
+
+
+@dataclass(frozen=True)
+class VehiclesConfig:
+    """The vehicles: model, names, start poses on the floor, goals (SCP modes), MAVSDK URLs.
+
+    ``start = "given"`` uses ``start_positions_m``; ``"random"`` draws ``count`` floor positions
+    uniformly over ``start_area_m`` (x0, y0, x1, y1), at least ``start_spacing_m`` apart.
+    Names default to ``cf1 .. cfN``. ``goals_m`` (one per vehicle) are the targets of the
+    ``scp`` and ``mpc_scp`` modes, reached within ``goal_tolerance_m``.
+    """
+
+    model: str = "px4_250"
+    count: int = field(default=4, metadata=spec(ge=1, le=10_000))
+    names: tuple[str, ...] = ()
+    start: Literal["given", "random"] = "given"
+    start_positions_m: tuple[tuple[float, float, float], ...] = ()
+    start_area_m: tuple[float, float, float, float] = field(
+        default=(-2.0, -2.0, 2.0, 2.0), metadata=spec(unit="m"))
+    start_spacing_m: float = field(default=0.5, metadata=spec(ge=0.0, le=100.0, unit="m"))
+    start_yaws_rad: tuple[float, ...] = ()
+    goals_m: tuple[tuple[float, float, float], ...] = ()
+    goal_tolerance_m: float = field(default=0.05, metadata=spec(gt=0.0, le=10.0, unit="m"))
+    urls: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        n = self.count
+        for key, seq in (("names", self.names), ("start_yaws_rad", self.start_yaws_rad),
+                         ("goals_m", self.goals_m), ("urls", self.urls)):
+            if seq and len(seq) != n:
+                raise ValueError(f"{key} has {len(seq)} entries, expected count = {n}")
+        if self.names and len(set(self.names)) != n:
+            raise ValueError(f"names must be unique, got {self.names}")
+        if self.start == "given" and len(self.start_positions_m) != n:
+            raise ValueError(
+                f"start = 'given' needs {n} start_positions_m, got {len(self.start_positions_m)}")
+        x0, y0, x1, y1 = self.start_area_m
+        if self.start == "random" and not (x1 > x0 and y1 > y0):
+            raise ValueError(f"start_area_m {self.start_area_m} must be (x0, y0, x1, y1), x1 > x0, y1 > y0")
+
+    @property
+    def vehicle_names(self) -> tuple[str, ...]:
+        return self.names or tuple(f"cf{i + 1}" for i in range(self.count))
+
+
+@dataclass(frozen=True)
+class FormationChange:
+    """From PSG iteration ``iteration`` on (1-based), the desired formation is ``formation``."""
+
+    iteration: int = field(metadata=spec(ge=1, le=1_000_000))
+    formation: str = ""
+
+
+@dataclass(frozen=True)
+class PsgSection:
+    """PSG: the bins, the formation (a mask name in ``data/formations/``, or ``"uniform"``),
+    how many iterations, the schedule, and how agents estimate the swarm distribution."""
+
+    grid: BinGrid
+    formation: str = "uniform"
+    iterations: int = field(default=2, metadata=spec(ge=1, le=100_000))
+    changes: tuple[FormationChange, ...] = ()
+    damage: tuple[Damage, ...] = ()
+    estimate: PsgSettings = PsgSettings()
+
+    def __post_init__(self) -> None:
+        for i, d in enumerate(self.damage):
+            bad = [b for b in d.bins if not 0 <= b < self.grid.n_bins]
+            if bad:
+                raise ValueError(f"damage[{i}].bins {bad} outside 0..{self.grid.n_bins - 1}")
+
+
+@dataclass(frozen=True)
+class OutputsConfig:
+    """What a run leaves besides report.json: figures, time-lapse, video, bag."""
+
+    figures: bool = True
+    timelapse: bool = True
+    video: bool = True
+    bag: bool = True
+    camera: CameraConfig = CameraConfig(width=640, height=480, rate_hz=5.0)
+    video_speedup: float = field(default=4.0, metadata=spec(gt=0.0, le=1000.0,
+                                 doc="simulated seconds per video second"))
+    timelapse_exposures: int = field(default=8, metadata=spec(ge=2, le=100))
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """One experiment, as loaded from its file (``source`` and ``text`` say where from)."""
+
+    name: str
+    mode: Literal["scp", "mpc_scp", "psg_mpc"]
+    description: str = ""
+    seed: int = field(default=0, metadata=spec(ge=0, le=2**63 - 1))
+    altitude_m: float = field(default=1.0, metadata=spec(gt=0.0, le=100.0, unit="m"))
+    setpoint_rate_hz: float = field(default=50.0, metadata=spec(gt=1.0, le=500.0, unit="Hz"))
+    settle_s: float = field(default=2.0, metadata=spec(ge=0.0, le=600.0, unit="s"))
+    takeoff_timeout_s: float = field(default=15.0, metadata=spec(gt=0.0, le=600.0, unit="s"))
+    time_limit_s: float = field(default=600.0, metadata=spec(gt=0.0, le=1e6, unit="s"))
+    room: RoomConfig = RoomConfig()
+    vehicles: VehiclesConfig = VehiclesConfig()
+    vicon: ViconConfig = ViconConfig()
+    radio: RadioConfig = RadioConfig()
+    planner: ScpSettings = ScpSettings()
+    mpc: MpcSettings = MpcSettings()
+    psg: PsgSection | None = None
+    outputs: OutputsConfig = OutputsConfig()
+    source: str = field(default="<memory>", init=False, compare=False)
+    text: str = field(default="", init=False, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.mode == "psg_mpc" and self.psg is None:
+            raise ValueError("mode 'psg_mpc' needs a [psg] section")
+        if self.mode in ("scp", "mpc_scp") and not self.vehicles.goals_m:
+            raise ValueError(f"mode {self.mode!r} needs vehicles.goals_m (one goal per vehicle)")
+        lo, hi = np.array(self.room.lower_m), np.array(self.room.upper_m)
+        if not lo[2] < self.altitude_m < hi[2]:
+            raise ValueError(f"altitude_m {self.altitude_m} is outside the room's z range")
+        for i, g in enumerate(self.vehicles.goals_m):
+            if not (np.all(np.array(g) > lo) and np.all(np.array(g) < hi)):
+                raise ValueError(f"vehicles.goals_m[{i}] {g} is outside the room")
+        for i, p in enumerate(self.vehicles.start_positions_m):
+            if not (np.all(np.array(p[:2]) > lo[:2]) and np.all(np.array(p[:2]) < hi[:2])):
+                raise ValueError(f"vehicles.start_positions_m[{i}] {p} is outside the room")
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return self.vehicles.vehicle_names
+
+    def start_positions(self) -> np.ndarray:
+        """(N, 3) start positions on the floor, m; a random start is drawn from the seed."""
+        v = self.vehicles
+        floor = self.room.lower_m[2]
+        if v.start == "given":
+            p = np.array(v.start_positions_m, dtype=float)
+            p[:, 2] = np.maximum(p[:, 2], floor)
+            return p
+        rng = np.random.default_rng([self.seed, 0x57A27])
+        x0, y0, x1, y1 = v.start_area_m
+        chosen: list[np.ndarray] = []
+        tries = 0
+        while len(chosen) < v.count:
+            tries += 1
+            if tries > 200 * v.count + 1000:
+                raise ConfigError(self.source, "vehicles.start_spacing_m",
+                                  f"cannot place {v.count} vehicles {v.start_spacing_m} m apart "
+                                  f"in start_area_m {v.start_area_m}")
+            c = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
+            if all(np.hypot(*(c - q)) >= v.start_spacing_m for q in chosen):
+                chosen.append(c)
+        xy = np.array(chosen)
+        return np.column_stack([xy, np.full(v.count, floor)])
+
+    def start_yaws(self) -> np.ndarray:
+        y = self.vehicles.start_yaws_rad
+        return np.array(y, dtype=float) if y else np.zeros(self.vehicles.count)
+
+
+def experiments_dir() -> Path:
+    return data_path("experiments")
+
+
+def list_experiments() -> list[str]:
+    """Names of the shipped experiments."""
+    return sorted(p.stem for p in experiments_dir().glob("*.toml"))
+
+
+def experiment_path(name_or_path: str | Path) -> Path:
+    """A shipped experiment's name, or a path to a TOML file."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        return p
+    shipped = experiments_dir() / f"{name_or_path}.toml"
+    if shipped.exists():
+        return shipped
+    raise ConfigError(str(name_or_path), "",
+                      f"no such experiment; shipped: {', '.join(list_experiments())}")
+
+
+def load_experiment(name_or_path: str | Path, seed: int | None = None) -> Experiment:
+    """Load and validate an experiment (a shipped name or a path); ``seed`` overrides the file's."""
+    path = experiment_path(name_or_path)
+    table = load_toml(path)
+    for key in ("room_lo", "room_hi"):
+        if isinstance(table.get("planner"), dict) and key in table["planner"]:
+            raise ConfigError(str(path), f"planner.{key}",
+                              "the planner's room bounds come from [room] (lower_m, upper_m)")
+    exp = from_table(Experiment, table, str(path))
+    if seed is not None:
+        if seed < 0:
+            raise ConfigError(str(path), "seed", f"--seed must be >= 0, got {seed}")
+        exp = dataclasses.replace(exp, seed=seed)
+    object.__setattr__(exp, "planner", dataclasses.replace(
+        exp.planner, room_lo=exp.room.lower_m, room_hi=exp.room.upper_m))
+    object.__setattr__(exp, "source", str(path))
+    object.__setattr__(exp, "text", path.read_text())
+    if exp.psg is not None:
+        _check_formations(exp)
+    return exp
+
+
+def _check_formations(exp: Experiment) -> None:
+    from guidance.formations import FormationError
+
+    for key, name in [("psg.formation", exp.psg.formation)] + [
+        (f"psg.changes[{i}].formation", c.formation) for i, c in enumerate(exp.psg.changes)
+    ]:
+        try:
+            formation_vector(name, exp.psg.grid)
+        except (FormationError, FileNotFoundError, ValueError) as exc:
+            raise ConfigError(exp.source, key, str(exc)) from None
+
+
+def formation_vector(name: str, grid: BinGrid) -> np.ndarray:
+    """The desired distribution pi for a formation name (``"uniform"`` or a mask file)."""
+    from guidance.formations import load_formation, uniform_formation
+
+    if name == "uniform":
+        return uniform_formation(grid)
+    return load_formation(name, grid)

@@ -1,0 +1,148 @@
+"""One rehearsal (or flight) from an experiment file to its output folder.
+
+:func:`execute` makes the backend's fleet, opens the bag, flies :func:`hil.experiment.run_experiment`,
+renders the time-lapse and the video (simulation only: they need the room camera), writes the
+report and the figures, and closes everything, whatever way the run ended. The first Ctrl-C
+asks the run to stop cleanly (the vehicles land, the outputs are written); a second one stops
+every vehicle's motors at once.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from hil.bag import BagRecorder
+from hil.experiment import RunResult, TruthProbe, run_experiment
+from hil.experiment_config import Experiment
+from hil.interface import Fleet
+from hil.pacing import PacedFleet
+from hil.report import write_report
+
+__all__ = ["BACKENDS", "Backend", "execute", "make_backend"]
+
+log = logging.getLogger(__name__)
+
+BACKENDS = ("sim", "ideal", "mavsdk")
+
+
+@dataclass
+class Backend:
+    """A fleet, the truth of a simulated one (or None), and its pictures (or None)."""
+
+    fleet: Fleet
+    truth: TruthProbe | None
+    pictures: Any | None  # an object with frame(t, exposure) and finish(out) -> dict
+    close: Callable[[], None]
+
+
+def make_backend(exp: Experiment, backend: str, gui: bool = False) -> Backend:
+    """The fleet of ``backend`` for ``exp``."""
+    if backend == "ideal":
+        from hil.ideal_backend import make_ideal
+
+        return make_ideal(exp)
+    if backend == "sim":
+        from hil.sim_backend import make_sim
+
+        return make_sim(exp, gui=gui)
+    if backend == "mavsdk":
+        from hil.mavsdk_backend import make_mavsdk
+
+        return make_mavsdk(exp)
+    raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+
+
+class _Interrupts:
+    """SIGINT once: stop cleanly; twice: emergency stop. SIGTERM: stop cleanly."""
+
+    def __init__(self, fleet: Fleet) -> None:
+        self.fleet = fleet
+        self.count = 0
+        self._old: dict[int, Any] = {}
+
+    def __enter__(self) -> "_Interrupts":
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        self.count += 1
+        if signum == signal.SIGINT and self.count >= 2:
+            log.error("second Ctrl-C: emergency stop of every vehicle")
+            self.fleet.emergency_stop()
+        else:
+            log.warning("signal %d: stopping the run cleanly (Ctrl-C again for an emergency stop)",
+                        signum)
+
+    def stop_requested(self) -> bool:
+        return self.count > 0
+
+    def __exit__(self, *exc: Any) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+def execute(exp: Experiment, backend: str, out: Path, realtime: bool = False, gui: bool = False,
+            progress: Callable[[float, str], None] | None = None) -> dict[str, Any]:
+    """Fly ``exp`` on ``backend``; write everything into ``out``; return the report."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    be = make_backend(exp, backend, gui=gui)
+    fleet: Fleet = PacedFleet(be.fleet) if (realtime and backend != "mavsdk") else be.fleet
+    recorder = None
+    result: RunResult | None = None
+    extra: dict[str, Any] = {"realtime": bool(realtime or backend == "mavsdk")}
+    try:
+        if exp.outputs.bag:
+            bag_path = out / "bag"
+            if bag_path.exists():
+                import shutil
+
+                shutil.rmtree(bag_path)
+            recorder = BagRecorder(
+                bag_path, fleet.names, experiment_name=exp.name, experiment_text=exp.text,
+                seed=exp.seed, backend=backend, simulated=be.truth is not None,
+                clock=fleet.clock, clock_step_s=getattr(be.fleet.clock, "dt", 0.0),
+                handle_signals=False,
+            )
+        hook = be.pictures.frame if be.pictures is not None else None
+        with _Interrupts(be.fleet) as interrupts:
+            result = run_experiment(exp, fleet, truth=be.truth, recorder=recorder,
+                                    frame_hook=hook, progress=progress,
+                                    stop=interrupts.stop_requested)
+        if be.pictures is not None:
+            try:
+                extra.update(be.pictures.finish(out))
+            except Exception:
+                log.exception("time-lapse or video failed")
+        if isinstance(fleet, PacedFleet):
+            extra["realtime_lag_s"] = round(fleet.clock.lag_s, 4)
+        report = write_report(exp, result, backend, out, extra=extra,
+                              with_figures=exp.outputs.figures)
+        if recorder is not None:
+            report["bag"] = "bag"
+        return report
+    finally:
+        if recorder is not None:
+            outcome = result.ended_by if result is not None else "exception"
+            recorder.close(outcome="completed" if outcome == "completed" else outcome)
+        try:
+            fleet.close()
+        finally:
+            be.close()
+
+
+def default_out_dir(exp: Experiment, backend: str) -> Path:
+    return Path("runs") / f"{exp.name}-{backend}-seed{exp.seed}"
+
+
+def final_positions(report: dict[str, Any]) -> np.ndarray:
+    return np.array(report["final_positions_m"], dtype=float)
