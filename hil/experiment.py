@@ -150,7 +150,7 @@ class _Run:
         self.mocap = _MocapState(n)
         self.active = np.ones(n, dtype=bool)
         self.yaws = exp.start_yaws()
-        self.log = RunLog(self.names, exp.planner.rcol, exp.room.bars_xy)
+        self.log = RunLog(self.names, exp.planner.rcol, exp.bars_xy)
         self.period = 1.0 / exp.setpoint_rate_hz
         self.trajectories: list[Trajectory] | None = None
         self.hold_positions: np.ndarray | None = None
@@ -281,7 +281,7 @@ class _Run:
 
     def _replan(self, t: float, targets: list) -> None:
         state = self.mocap.state(t)
-        trajs, events = self.mpc.replan(t, state, targets, self.exp.room.bars_xy, active=self.active)
+        trajs, events = self.mpc.replan(t, state, targets, self.exp.bars_xy, active=self.active)
         self.log.replan_count += 1
         self._note_events(events)
         self.trajectories = trajs
@@ -293,7 +293,7 @@ class _Run:
         self._wait(lambda: bool(np.all(np.isfinite(self.mocap.p))), 5.0, "motion capture of every vehicle")
         self.fleet.arm()
         self.fleet.takeoff(self.exp.altitude_m)
-        floor = self.exp.room.lower_m[2]
+        floor = 0.0
         target_z = floor + self.exp.altitude_m
 
         def airborne() -> bool:
@@ -309,7 +309,7 @@ class _Run:
         goals = np.array(self.exp.vehicles.goals_m, dtype=float)
         t = self.clock.now()
         state = self.mocap.state(t)
-        result = scp_plan(state, self._targets_points(goals), self.exp.room.bars_xy,
+        result = scp_plan(state, self._targets_points(goals), self.exp.bars_xy,
                           self.exp.planner, t0=t)
         self._note_events(result.events)
         self.log.replan_count += 1
@@ -367,6 +367,9 @@ class _Run:
                 self.frame_hook(self.clock.now(), True)
             log.info("PSG iteration %d: Hellinger %.3f, %d transitions", it,
                      self.log.hellinger[-1], self.log.transitions[-1])
+            if self.log.hellinger[-1] <= psg.stop_below:
+                log.info("formation reached after %d iterations", it)
+                break
 
     def _damage(self, d, current: np.ndarray) -> None:
         hit = np.isin(current, d.bins) | np.isin(np.arange(len(self.names)), d.agents)

@@ -5,7 +5,8 @@ each a frozen dataclass of the module that uses it:
 
 - top level: ``name``, ``description``, ``mode`` (``"scp"``, ``"mpc_scp"`` or ``"psg_mpc"``),
   ``seed``, ``altitude_m``, ``setpoint_rate_hz``, ``settle_s``, ``time_limit_s``;
-- ``[room]`` bounds and ``[[room.bars]]`` (the wooden bars);
+- ``[room]`` bounds (:class:`testbed.world.RoomConfig`) and ``[[bars]]`` (the wooden bars,
+  :class:`testbed.world.BarConfig`);
 - ``[vehicles]`` model, names, start positions (or a random start), goals, MAVSDK URLs;
 - ``[vicon]`` (:class:`testbed.vicon.ViconConfig`), ``[radio]`` (:class:`testbed.radio.RadioConfig`);
 - ``[planner]`` (:class:`guidance.scp.ScpSettings`) and ``[mpc]`` (:class:`guidance.mpc.MpcSettings`);
@@ -34,15 +35,14 @@ from guidance.scp import ScpSettings
 from testbed.camera import CameraConfig
 from testbed.radio import RadioConfig
 from testbed.vicon import ViconConfig
+from testbed.world import BarConfig, RoomConfig
 
 __all__ = [
-    "BarConfig",
-    "Experiment",
+        "Experiment",
     "FormationChange",
     "OutputsConfig",
     "PsgSection",
-    "RoomConfig",
-    "VehiclesConfig",
+        "VehiclesConfig",
     "experiment_path",
     "list_experiments",
     "load_experiment",
@@ -50,41 +50,6 @@ __all__ = [
 ]
 
 DEFAULT_EXPERIMENT = "c_psg_mpc_quadrants"
-
-
-@dataclass(frozen=True)
-class BarConfig:
-    """A vertical wooden bar standing on the floor at (x, y), world frame."""
-
-    x_m: float = field(metadata=spec(ge=-1000.0, le=1000.0, unit="m"))
-    y_m: float = field(metadata=spec(ge=-1000.0, le=1000.0, unit="m"))
-    half_width_m: float = field(default=0.025, metadata=spec(gt=0.0, le=1.0, unit="m"))
-    height_m: float = field(default=2.5, metadata=spec(gt=0.0, le=20.0, unit="m"))
-    shape: Literal["box", "cylinder"] = "box"
-
-
-@dataclass(frozen=True)
-class RoomConfig:
-    """The flight room: an axis-aligned box, floor at ``lower_m[2]`` (world frame, z up)."""
-
-    lower_m: tuple[float, float, float] = field(
-        default=(-3.0, -3.0, 0.0), metadata=spec(ge=-1000.0, le=1000.0, unit="m"))
-    upper_m: tuple[float, float, float] = field(
-        default=(3.0, 3.0, 3.0), metadata=spec(ge=-1000.0, le=1000.0, unit="m"))
-    bars: tuple[BarConfig, ...] = ()
-
-    def __post_init__(self) -> None:
-        lo, hi = np.array(self.lower_m), np.array(self.upper_m)
-        if not np.all(hi > lo):
-            raise ValueError(f"upper_m {self.upper_m} must exceed lower_m {self.lower_m} on every axis")
-        for i, bar in enumerate(self.bars):
-            if not (lo[0] < bar.x_m < hi[0] and lo[1] < bar.y_m < hi[1]):
-                raise ValueError(f"bars[{i}] at ({bar.x_m}, {bar.y_m}) is outside the room")
-
-    @property
-    def bars_xy(self) -> np.ndarray:
-        """(M, 2) bar axes, m."""
-        return np.array([[b.x_m, b.y_m] for b in self.bars], dtype=float).reshape(-1, 2)
 
 
 @dataclass(frozen=True)
@@ -149,6 +114,8 @@ class PsgSection:
     changes: tuple[FormationChange, ...] = ()
     damage: tuple[Damage, ...] = ()
     estimate: PsgSettings = PsgSettings()
+    stop_below: float = field(default=-1.0, metadata=spec(
+        ge=-1.0, le=1.0, doc="stop the PSG iterations once the Hellinger distance is <= this"))
 
     def __post_init__(self) -> None:
         for i, d in enumerate(self.damage):
@@ -185,6 +152,7 @@ class Experiment:
     takeoff_timeout_s: float = field(default=15.0, metadata=spec(gt=0.0, le=600.0, unit="s"))
     time_limit_s: float = field(default=600.0, metadata=spec(gt=0.0, le=1e6, unit="s"))
     room: RoomConfig = RoomConfig()
+    bars: tuple[BarConfig, ...] = ()
     vehicles: VehiclesConfig = VehiclesConfig()
     vicon: ViconConfig = ViconConfig()
     radio: RadioConfig = RadioConfig()
@@ -200,7 +168,10 @@ class Experiment:
             raise ValueError("mode 'psg_mpc' needs a [psg] section")
         if self.mode in ("scp", "mpc_scp") and not self.vehicles.goals_m:
             raise ValueError(f"mode {self.mode!r} needs vehicles.goals_m (one goal per vehicle)")
-        lo, hi = np.array(self.room.lower_m), np.array(self.room.upper_m)
+        lo, hi = np.array(self.room.lo_m), np.array(self.room.hi_m)
+        for i, bar in enumerate(self.bars):
+            if not (lo[0] < bar.position_m[0] < hi[0] and lo[1] < bar.position_m[1] < hi[1]):
+                raise ValueError(f"bars[{i}] at {bar.position_m} is outside the room")
         if not lo[2] < self.altitude_m < hi[2]:
             raise ValueError(f"altitude_m {self.altitude_m} is outside the room's z range")
         for i, g in enumerate(self.vehicles.goals_m):
@@ -214,10 +185,15 @@ class Experiment:
     def names(self) -> tuple[str, ...]:
         return self.vehicles.vehicle_names
 
+    @property
+    def bars_xy(self) -> np.ndarray:
+        """(M, 2) bar axes, m, world frame."""
+        return np.array([b.position_m for b in self.bars], dtype=float).reshape(-1, 2)
+
     def start_positions(self) -> np.ndarray:
         """(N, 3) start positions on the floor, m; a random start is drawn from the seed."""
         v = self.vehicles
-        floor = self.room.lower_m[2]
+        floor = 0.0
         if v.start == "given":
             p = np.array(v.start_positions_m, dtype=float)
             p[:, 2] = np.maximum(p[:, 2], floor)
@@ -271,14 +247,14 @@ def load_experiment(name_or_path: str | Path, seed: int | None = None) -> Experi
     for key in ("room_lo", "room_hi"):
         if isinstance(table.get("planner"), dict) and key in table["planner"]:
             raise ConfigError(str(path), f"planner.{key}",
-                              "the planner's room bounds come from [room] (lower_m, upper_m)")
+                              "the planner's room bounds come from [room] (lo_m, hi_m)")
     exp = from_table(Experiment, table, str(path))
     if seed is not None:
         if seed < 0:
             raise ConfigError(str(path), "seed", f"--seed must be >= 0, got {seed}")
         exp = dataclasses.replace(exp, seed=seed)
     object.__setattr__(exp, "planner", dataclasses.replace(
-        exp.planner, room_lo=exp.room.lower_m, room_hi=exp.room.upper_m))
+        exp.planner, room_lo=exp.room.lo_m, room_hi=exp.room.hi_m))
     object.__setattr__(exp, "source", str(path))
     object.__setattr__(exp, "text", path.read_text())
     if exp.psg is not None:
