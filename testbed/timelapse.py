@@ -10,8 +10,9 @@ their trails. The segmentation mask of each frame says which pixels show a vehic
   every physics step, see :func:`project_tracks`) or the centroids of each vehicle's mask in every
   frame seen (:class:`Timelapse` gathers them from all frames, cheaply, and keeps whole frames
   only for the exposures);
-- **exposures** are pasted oldest first, newest on top; older ones blend into the background
-  (``fade``: opacity of the oldest, rising linearly to 1 for the newest).
+- **exposures** are pasted oldest first, newest on top, hiding the trail behind them; older ones
+  blend into the clean background (``fade``: opacity of the oldest, rising linearly to 1 for the
+  newest).
 
 Video: :class:`VideoWriter` streams RGB frames to an H.264 MP4 (``libx264``, ``yuv420p``,
 ``+faststart``, even dimensions by edge padding) through the ffmpeg binary bundled in the
@@ -29,6 +30,11 @@ API::
     write_png(path, rgb) -> Path
     with VideoWriter(path, fps=10.0) as video: video.append(frame_or_rgb, time=None)
     write_video(path, frames, fps) -> Path          # frames: Frames or (H,W,3) uint8 arrays
+
+    # a whole run's pictures (the ``pictures`` object of a simulation backend):
+    pics = RunPictures(camera, body_ids, exposures=8, video_speedup=4.0)
+    pics.frame(t, mark)     # call every control tick; mark=True ends a time-lapse segment
+    pics.finish(out_dir) -> {"timelapse": [png names], "video": "video.mp4", ...}
 """
 
 from __future__ import annotations
@@ -45,7 +51,7 @@ from testbed.camera import Camera, Frame
 
 __all__ = [
     "PALETTE", "Timelapse", "clean_background", "compose_timelapse", "mask_centroids",
-    "project_tracks", "write_png", "VideoWriter", "write_video",
+    "project_tracks", "write_png", "VideoWriter", "write_video", "ExposureBuffer", "RunPictures",
 ]
 
 log = logging.getLogger(__name__)
@@ -161,6 +167,7 @@ def compose_timelapse(exposures: Sequence[Frame], body_ids: Iterable[int],
     trails = np.asarray(trails, dtype=float)
     if trails.ndim != 3 or trails.shape[1:] != (len(ids), 2):
         raise ValueError(f"trails must be (T, {len(ids)}, 2), got {trails.shape}")
+    clean = image.copy()
     _draw_trails(image, trails, cols, trail_thickness)
     k = len(exposures)
     for j, f in enumerate(exposures):
@@ -168,8 +175,8 @@ def compose_timelapse(exposures: Sequence[Frame], body_ids: Iterable[int],
         m = np.isin(f.segmentation, ids)
         if alpha >= 1.0:
             image[m] = f.rgb[m]
-        else:
-            image[m] = (alpha * f.rgb[m] + (1.0 - alpha) * image[m]).round().astype(np.uint8)
+        else:  # faded into the room, and still hiding the trail behind it
+            image[m] = (alpha * f.rgb[m] + (1.0 - alpha) * clean[m]).round().astype(np.uint8)
     if caption:
         times = ", ".join(f"{f.time:.1f}" for f in exposures)
         _put_text(image, f"t = {times} s", (8, h - 10))
@@ -314,3 +321,152 @@ def write_video(path: str | Path, frames: Iterable[Frame | np.ndarray], fps: flo
         for f in frames:
             video.append(f)
     return video.path
+
+
+class ExposureBuffer:
+    """Keeps at most ``2 * n`` frames of a stream of unknown length, evenly spread in time.
+
+    Every frame is offered; the buffer keeps every ``stride``-th one and doubles the stride
+    (dropping every other kept frame) when full, so memory stays bounded however long the run.
+    :meth:`pick` returns ``n`` of them evenly spaced, always with the first and the last offered.
+    Kept frames drop their depth buffer (not needed for pictures).
+    """
+
+    def __init__(self, n: int) -> None:
+        if n < 1:
+            raise ValueError(f"n must be >= 1, got {n}")
+        self.n = int(n)
+        self._kept: list[tuple[int, Frame]] = []
+        self._stride = 1
+        self._count = 0
+        self._last: Frame | None = None
+
+    def offer(self, frame: Frame) -> None:
+        """Offer the next frame of the stream."""
+        slim = Frame(frame.time, frame.rgb, frame.segmentation, np.zeros((0, 0), np.float32),
+                     frame.camera, frame.near_m, frame.far_m)
+        if self._count % self._stride == 0:
+            self._kept.append((self._count, slim))
+            if len(self._kept) > 2 * self.n:
+                self._stride *= 2
+                self._kept = [(k, f) for k, f in self._kept if k % self._stride == 0]
+        self._last = slim
+        self._count += 1
+
+    def __len__(self) -> int:
+        return self._count
+
+    def pick(self) -> list[Frame]:
+        """Up to ``n`` frames, oldest first, evenly spaced, ending with the last one offered."""
+        if self._last is None:
+            return []
+        frames = [f for _, f in self._kept]
+        if frames[-1] is not self._last:
+            frames.append(self._last)
+        if len(frames) <= self.n:
+            return frames
+        idx = np.unique(np.round(np.linspace(0, len(frames) - 1, self.n)).astype(int))
+        return [frames[i] for i in idx]
+
+
+class RunPictures:
+    """A run's time-lapse images and video from one room camera.
+
+    :meth:`frame` is called as the run goes (``frame(t, mark)``, e.g. every control tick): a frame
+    is rendered when the camera is due (``camera.config.rate_hz`` of simulated time) or when
+    ``mark`` is True. Every rendered frame goes to the video (``video_speedup`` simulated seconds
+    per video second) and to the trails; a marked frame ends a time-lapse *segment* (for PSG, one
+    per iteration), whose image shows ``exposures`` instants of the segment, the last being the
+    marked one. :meth:`finish` writes what is left and returns the files written, relative to the
+    output folder, for the run report.
+    """
+
+    def __init__(self, camera: Camera, body_ids: Iterable[int], exposures: int = 8,
+                 video_speedup: float = 4.0, timelapse: bool = True, video: bool = True,
+                 colors: np.ndarray | None = None) -> None:
+        if camera.config.rate_hz <= 0 and video:
+            raise ValueError("a video needs a camera with rate_hz > 0")
+        if not video_speedup > 0:
+            raise ValueError(f"video_speedup must be > 0, got {video_speedup}")
+        self.camera = camera
+        self.body_ids = _ids(body_ids)
+        self.colors = _colors(len(self.body_ids), colors)
+        self.exposures = int(exposures)
+        self.video_speedup = float(video_speedup)
+        self.do_timelapse = timelapse
+        self.do_video = video
+        self._video: VideoWriter | None = None
+        self._video_dir: Path | None = None
+        self._images: list[np.ndarray] = []
+        self._segment_start: Frame | None = None
+        self._new_segment()
+        self.frames_rendered = 0
+        self._result: dict | None = None
+
+    def _new_segment(self, first: Frame | None = None) -> None:
+        self._buffer = ExposureBuffer(self.exposures)
+        self._tracks: list[np.ndarray] = []
+        if first is not None:  # a segment starts where the last one ended
+            self._buffer.offer(first)
+            self._tracks.append(mask_centroids(first, self.body_ids))
+
+    def frame(self, t: float, mark: bool = False) -> None:
+        """Render at ``t`` s if the camera is due or ``mark``; ``mark`` ends a segment."""
+        due = self.camera.due(t)
+        if not (due or mark):
+            return
+        f = self.camera.capture_if_due(t) if due else self.camera.capture(t)
+        if f is None:  # pragma: no cover - due() said yes
+            return
+        self.frames_rendered += 1
+        if self.do_video and due:
+            if self._video is None:
+                self._video = VideoWriter(self._video_path(), fps=self.camera.config.rate_hz *
+                                          self.video_speedup)
+            self._video.append(f)
+        if self.do_timelapse:
+            self._buffer.offer(f)
+            self._tracks.append(mask_centroids(f, self.body_ids))
+            if mark:
+                self._close_segment()
+                self._new_segment(first=f)
+
+    def _video_path(self) -> Path:
+        # the folder is only known at finish(): stream to a temporary name beside the process
+        import tempfile
+        self._video_dir = Path(tempfile.mkdtemp(prefix="testbed-video-"))
+        return self._video_dir / "video.mp4"
+
+    def _close_segment(self) -> None:
+        picked = self._buffer.pick()
+        if len(picked) < 2:
+            return
+        self._images.append(compose_timelapse(picked, self.body_ids,
+                                              trails=np.stack(self._tracks),
+                                              colors=self.colors))
+
+    def finish(self, out: str | Path) -> dict:
+        """Write ``timelapse_<k>.png`` and ``video.mp4`` into ``out``; the names written."""
+        import shutil
+        if self._result is not None:
+            return dict(self._result)
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        result: dict = {}
+        if self.do_timelapse:
+            if len(self._buffer) > 1 or not self._images:
+                self._close_segment()
+            names = []
+            for k, image in enumerate(self._images, start=1):
+                names.append(write_png(out / f"timelapse_{k}.png", image).name)
+            result["timelapse"] = names
+        if self._video is not None:
+            self._video.close()
+            target = out / "video.mp4"
+            shutil.move(str(self._video.path), target)
+            shutil.rmtree(self._video_dir, ignore_errors=True)
+            result["video"] = target.name
+            result["video_frames"] = self._video.frames_written
+            self._video = None
+        self._result = result
+        return dict(result)
