@@ -244,13 +244,16 @@ class Px4EmulatorGroup:
     """Several emulated PX4 vehicles over one shared dynamics object, served by one thread.
 
     ``ground_ports[i]`` is where vehicle ``i`` sends (MAVSDK ``udpin://host:port``);
-    ``system_ids`` default to 1..N. Start positions (N, 3) are world ENU, m.
+    ``system_ids`` default to 1..N. Start positions (N, 3) are world ENU, m, start yaws (N,) rad.
+    With ``vicon_config`` (a ``testbed.vicon.ViconConfig``) a simulated VICON observes the
+    vehicles, in the group's time (s since :meth:`start`), seeded by ``seed``.
     """
 
     def __init__(self, ground_ports: list[int], start_positions: np.ndarray, *,
                  system_ids: list[int] | None = None, config: EmulatorConfig = EmulatorConfig(),
                  dynamics: VehicleDynamics | None = None, host: str = "127.0.0.1",
-                 listen: bool = False, vicon_config=None, seed: int = 0) -> None:
+                 listen: bool = False, vicon_config=None, seed: int = 0,
+                 start_yaws: np.ndarray | None = None) -> None:
         n = len(ground_ports)
         p0 = np.asarray(start_positions, dtype=float)
         if p0.shape != (n, 3):
@@ -259,7 +262,7 @@ class Px4EmulatorGroup:
         if len(ids) != n:
             raise ValueError(f"{n} ports but {len(ids)} system ids")
         self.cfg = config
-        self.dyn: VehicleDynamics = dynamics if dynamics is not None else PointMassModel(p0, None, PointMassConfig())
+        self.dyn: VehicleDynamics = dynamics if dynamics is not None else PointMassModel(p0, start_yaws, PointMassConfig())
         self.links = [
             Px4Link(i, ids[i], config, listen_port=port, host=host) if listen
             else Px4Link(i, ids[i], config, ground=(host, port), host=host)
@@ -317,8 +320,8 @@ class Px4EmulatorGroup:
             return self.dyn.p.copy(), self.dyn.quaternions()
 
     def time(self) -> float:
-        """Seconds since the group started (the emulator's simulated time)."""
-        return self._t_sim
+        """Wall seconds since the group started (the simulated VICON's time base)."""
+        return time.monotonic() - self.t0
 
     def vicon_source(self):
         """A :class:`hil.mavsdk.PoseSource` of this group's simulated VICON (needs ``vicon_config``)."""

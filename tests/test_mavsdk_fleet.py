@@ -1,0 +1,294 @@
+"""MavsdkFleet against loopback PX4 vehicles: real MAVSDK 4, real MAVLink over UDP, no mocks.
+
+Every test starts its own emulated vehicles on ports the OS reports free, so concurrent runs do
+not clash. The motion capture is the emulator's simulated VICON (``testbed.vicon``) watching the
+emulated vehicles, forwarded by the fleet to the vehicles through MAVSDK's Mocap plugin.
+"""
+
+from __future__ import annotations
+
+import collections
+import time
+
+import numpy as np
+import pytest
+from mavsdk import ComponentType, Configuration, Mavsdk
+from mavsdk.plugins.offboard import Offboard, OffboardError, OffboardResult
+
+from hil import frames
+from hil.ideal import IdealConfig, IdealFleet
+from hil.interface import Fleet, FleetError, LinkState, SetpointBatch
+from hil.mavsdk import MavsdkConfig, MavsdkFleet, VehicleLink
+from hil.px4_emulator import Px4EmulatorGroup, free_udp_ports
+from testbed.vicon import ViconBlackout, ViconConfig
+
+START = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 0.0]])
+NAMES = ("cf1", "cf2", "cf3", "cf4")
+QUIET_VICON = ViconConfig(dropout_probability=0.0, occlusion_rate_hz=0.0)
+
+
+def _group(n: int = 4, vicon: ViconConfig = QUIET_VICON, **kw) -> tuple[Px4EmulatorGroup, list[int]]:
+    ports = free_udp_ports(n)
+    return Px4EmulatorGroup(ports, START[:n], vicon_config=vicon, seed=3, **kw).start(), ports
+
+
+def _fleet(group: Px4EmulatorGroup, ports: list[int], config: MavsdkConfig = MavsdkConfig()) -> MavsdkFleet:
+    links = [VehicleLink(NAMES[i], f"udpin://127.0.0.1:{p}") for i, p in enumerate(ports)]
+    return MavsdkFleet(links, group.vicon_source(), config)
+
+
+def wait_until(fleet: Fleet, predicate, timeout: float, what: str) -> None:
+    t_end = fleet.clock.now() + timeout
+    while not predicate():
+        if fleet.clock.now() > t_end:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}: {fleet.status()}")
+        fleet.clock.sleep(0.05)
+
+
+def take_off(fleet: Fleet, altitude: float = 1.0) -> np.ndarray:
+    """Arm, take off and wait for every vehicle to hover; the hover positions (N, 3)."""
+    wait_until(fleet, lambda: all(s.healthy and s.mocap_age_s < 0.1 for s in fleet.status()), 3.0,
+               "pre-flight checks")
+    start = fleet.poses().positions.copy()
+    fleet.arm()
+    fleet.takeoff(altitude)
+    target = start[:, 2] + altitude
+    wait_until(fleet, lambda: np.all(np.abs(fleet.poses().positions[:, 2] - target) < 0.03)
+               and all(s.in_air for s in fleet.status()), 8.0, "take-off")
+    return fleet.poses().positions.copy()
+
+
+def out_and_back(fleet: Fleet, rate_hz: float = 30.0, leg_s: float = 1.5) -> np.ndarray:
+    """Every vehicle flies 0.8 m out along its own direction and back (straight legs with
+    velocity feed-forward), then holds 1.5 s; returns where each one ended (N, 3)."""
+    hover = take_off(fleet)
+    n = len(fleet.names)
+    ang = np.arange(n) * 2 * np.pi / n
+    out = hover + 0.8 * np.column_stack([np.cos(ang), np.sin(ang), 0.3 * np.ones(n)])
+    t0 = fleet.clock.now()
+    for a, b, k0 in ((hover, out, 0), (out, hover, 1)):
+        vel = (b - a) / leg_s
+        steps = int(leg_s * rate_hz)
+        for k in range(1, steps + 1):
+            s = k / steps
+            fleet.send_setpoints(SetpointBatch(a + s * (b - a), vel if k < steps else 0 * vel,
+                                               np.zeros((n, 3)), np.zeros(n)))
+            fleet.clock.sleep_until(t0 + (k0 * steps + k) / rate_hz)
+    t1 = fleet.clock.now()
+    while fleet.clock.now() < t1 + 1.5:
+        fleet.send_setpoints(SetpointBatch.hold(hover))
+        fleet.clock.sleep(1.0 / rate_hz)
+    return fleet.poses().positions.copy(), hover
+
+
+def test_same_experiment_through_mavsdk_and_ideal_backends():
+    group, ports = _group()
+    fleet = _fleet(group, ports)
+    try:
+        assert isinstance(fleet, Fleet)
+        t0 = time.monotonic()
+        final_mav, hover_mav = out_and_back(fleet)
+        assert all(s.mode == "offboard" for s in fleet.status())
+        fleet.land()
+        wait_until(fleet, lambda: not any(s.in_air or s.armed for s in fleet.status()), 6.0, "landing")
+        assert time.monotonic() - t0 < 20.0
+    finally:
+        fleet.close()
+        group.stop()
+    ideal = IdealFleet(NAMES, START, IdealConfig())
+    final_ideal, hover_ideal = out_and_back(ideal)
+    # Both complete and end back at their hover points, and agree with each other.
+    assert np.linalg.norm(final_mav - hover_mav, axis=1).max() < 0.05
+    assert np.linalg.norm(final_ideal - hover_ideal, axis=1).max() < 0.01
+    assert np.linalg.norm(final_mav - final_ideal, axis=1).max() < 0.10
+
+
+def test_offboard_start_fails_cleanly_before_any_setpoint():
+    group, ports = _group(1)
+    try:
+        m = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+        m.add_any_connection(f"udpin://127.0.0.1:{ports[0]}")
+        system = m.first_autopilot(3.0)
+        assert system is not None
+        off = Offboard(system)
+        with pytest.raises(OffboardError) as err:
+            off.start()
+        assert err.value.result == OffboardResult.NO_SETPOINT_SET
+        if off.is_active():
+            off.stop()
+        time.sleep(0.3)
+        link = group.links[0]
+        # Nothing was asked of the vehicle: no mode change, no setpoint.
+        assert not any(cmd == 176 for _, cmd, _ in link.commands)
+        assert len(link.setpoints) == 0 and not link.offboard
+        m.destroy()
+    finally:
+        group.stop()
+
+
+def test_setpoints_arrive_at_the_configured_rate_then_hold_and_land():
+    group, ports = _group(2)
+    fleet = _fleet(group, ports, MavsdkConfig(setpoint_rate_hz=25.0))
+    try:
+        hover = take_off(fleet)
+        # Setpoints before offboard (still taking off) were kept, not sent: none arrived yet.
+        assert all(len(l.setpoints) == 0 for l in group.links)
+        target = hover + np.array([0.3, -0.2, 0.1])
+        t_end = time.monotonic() + 2.0
+        while time.monotonic() < t_end:  # the caller pushes at 100 Hz
+            fleet.send_setpoints(SetpointBatch(target, np.zeros((2, 3)), np.zeros((2, 3)), np.array([0.0, 0.5])))
+            time.sleep(0.01)
+        for link in group.links:
+            times = np.array([s.time for s in link.setpoints if s.time > t_end - 1.5 and s.time <= t_end])
+            rate = (len(times) - 1) / (times[-1] - times[0])
+            assert 22.0 < rate < 27.0, rate  # 25 Hz budget, not the caller's 100 Hz
+            assert link.offboard
+        last = group.links[1].setpoints[-1]
+        np.testing.assert_allclose(last.position_ned, frames.enu_to_ned(target[1]), atol=1e-5)
+        assert last.yaw_ned == pytest.approx(frames.yaw_enu_to_ned(0.5), abs=1e-5)
+        wait_until(fleet, lambda: np.abs(fleet.poses().positions - target).max() < 0.03, 4.0, "setpoint reached")
+        fleet.hold()
+        wait_until(fleet, lambda: all(s.mode == "hold" for s in fleet.status()), 3.0, "hold")
+        n_before = [len(l.setpoints) for l in group.links]
+        fleet.send_setpoints(SetpointBatch.hold(hover))  # latched: ignored
+        time.sleep(0.5)
+        assert [len(l.setpoints) for l in group.links] == n_before  # offboard stopped, no re-sends
+        np.testing.assert_allclose(fleet.poses().positions, target, atol=0.03)
+        fleet.land()
+        wait_until(fleet, lambda: not any(s.in_air or s.armed for s in fleet.status()), 6.0, "landing")
+        np.testing.assert_allclose(fleet.poses().positions[:, 2], START[:2, 2], atol=0.01)
+    finally:
+        fleet.close()
+        group.stop()
+
+
+def test_mocap_arrives_in_ned_and_matches_truth():
+    yaws = np.array([0.0, 0.7, -2.0])
+    group, ports = _group(3, start_yaws=yaws)
+    fleet = _fleet(group, ports, MavsdkConfig(mocap_rate_hz=40.0))
+    try:
+        time.sleep(1.5)
+        p_true, q_true = group.truth()
+        for i, link in enumerate(group.links):
+            got = [r for r in link.mocap if r.time > time.monotonic() - 1.0]
+            assert 34 <= len(got) <= 42  # 40 Hz forwarding of a 100 Hz VICON
+            pos = np.array([r.position_ned for r in got])
+            # VICON noise is 0.5 mm per axis: the mean is at the true NED position.
+            np.testing.assert_allclose(pos.mean(axis=0), frames.enu_to_ned(p_true[i]), atol=1e-3)
+            assert np.abs(pos - frames.enu_to_ned(p_true[i])).max() < 0.004
+            q_ned = frames.quat_enu_flu_to_ned_frd(q_true[i])
+            for r in got[:5]:
+                assert abs(abs(np.dot(r.q_wxyz, q_ned)) - 1.0) < 1e-4
+            rpy = frames.euler_from_quat_wxyz(np.array(got[-1].q_wxyz))
+            assert np.angle(np.exp(1j * (rpy[2] - frames.yaw_enu_to_ned(yaws[i])))) == pytest.approx(0, abs=0.01)
+            assert all(r.kind == "vision_position_estimate" for r in got)
+            # time_usec is the VICON capture time, and samples arrive within 50 ms of it.
+            lag = np.array([r.time - r.time_usec * 1e-6 for r in got])
+            assert np.all((lag > 0.0) & (lag < 0.05))
+    finally:
+        fleet.close()
+        group.stop()
+
+
+def test_killed_vehicle_is_reported_lost_and_the_others_hold():
+    t_start = time.monotonic()
+    group, ports = _group()
+    fleet = _fleet(group, ports)
+    try:
+        hover = take_off(fleet)
+        for _ in range(20):
+            fleet.send_setpoints(SetpointBatch.hold(hover))
+            fleet.clock.sleep(1 / 30)
+        assert all(s.mode == "offboard" for s in fleet.status())
+        fleet.events()
+        t_kill = fleet.clock.now()
+        group.power_off(2)
+        lost_at = None
+        while fleet.clock.now() < t_kill + 3.0 and lost_at is None:
+            fleet.send_setpoints(SetpointBatch.hold(hover))  # the experiment keeps going
+            for e in fleet.events():
+                if e.kind == "link_lost":
+                    assert e.vehicle == "cf3"
+                    lost_at = e.time
+            fleet.clock.sleep(1 / 30)
+        assert lost_at is not None and lost_at - t_kill < 2.0
+        st = fleet.status()
+        assert st[2].link == LinkState.LOST and not st[2].healthy
+        wait_until(fleet, lambda: all(fleet.status()[i].mode == "hold" for i in (0, 1, 3)), 2.0, "others hold")
+        fleet.clock.sleep(1.0)
+        p = fleet.poses().positions
+        others = [0, 1, 3]
+        assert np.linalg.norm(p[others] - hover[others], axis=1).max() < 0.03
+        fleet.land(tuple(NAMES[i] for i in others))
+        wait_until(fleet, lambda: not any(fleet.status()[i].in_air for i in others), 6.0, "landing")
+        with pytest.raises(FleetError, match="cf3"):
+            fleet.arm()
+    finally:
+        fleet.close()
+        group.stop()
+    assert time.monotonic() - t_start < 25.0
+
+
+def test_takeoff_refused_while_mocap_stale():
+    # cf2 occluded from the start; cf1 goes dark 2 s in.
+    vicon = ViconConfig(dropout_probability=0.0, occlusion_rate_hz=0.0,
+                        blackouts=(ViconBlackout(1, 0.0, 1e6), ViconBlackout(0, 2.0, 1e6)))
+    group, ports = _group(3, vicon=vicon)
+    fleet = _fleet(group, ports)
+    try:
+        time.sleep(0.3)
+        with pytest.raises(FleetError, match=r"cf2 \(never seen\)"):
+            fleet.takeoff(1.0)
+        # The vehicle's own check agrees: PX4 refuses to arm without a position estimate.
+        with pytest.raises(FleetError, match=r"arm failed: cf2 \(COMMAND_DENIED\)"):
+            fleet.arm()
+        while group.time() < 2.8:  # VICON loses cf1 at 2.0 s of the emulator's time
+            time.sleep(0.05)
+        with pytest.raises(FleetError, match=r"cf1 \(last pose (0\.[89]|1\.[0-4])\d s old\), cf2 \(never seen\)"):
+            fleet.takeoff(1.0)
+        kinds = collections.Counter(e.kind for e in fleet.events())
+        assert kinds["takeoff_refused"] == 4
+        assert not any(cmd == 22 for l in group.links for _, cmd, _ in l.commands)
+        assert not any(s.in_air for s in fleet.status())
+    finally:
+        fleet.close()
+        group.stop()
+
+
+def test_repeated_system_id_is_refused_with_a_clear_error():
+    ports = free_udp_ports(2)
+    group = Px4EmulatorGroup(ports, START[:2], system_ids=[7, 7]).start()
+    try:
+        links = [VehicleLink("a", f"udpin://127.0.0.1:{ports[0]}"), VehicleLink("b", f"udpin://127.0.0.1:{ports[1]}")]
+
+        class Nowhere:
+            def latest(self):
+                raise AssertionError("not reached")
+
+        with pytest.raises(FleetError, match="both report system id 7"):
+            MavsdkFleet(links, Nowhere(), MavsdkConfig(discovery_timeout_s=4.0))
+        shared = [VehicleLink("a", "udpin://127.0.0.1:1"), VehicleLink("b", "udpin://127.0.0.1:1")]
+        with pytest.raises(FleetError, match="give each its system_id"):
+            MavsdkFleet(shared, Nowhere())
+    finally:
+        group.stop()
+
+
+def test_geofence_clips_setpoints_before_they_leave():
+    group, ports = _group(1)
+    fleet = _fleet(group, ports)
+    try:
+        hover = take_off(fleet)
+        fleet.events()
+        far = hover + np.array([[5.0, 0.0, 0.0]])  # the room ends at x = 3 m
+        for _ in range(45):
+            fleet.send_setpoints(SetpointBatch.hold(far))
+            fleet.clock.sleep(1 / 30)
+        last = group.links[0].setpoints[-1]
+        assert last.position_ned[1] == pytest.approx(3.0)  # NED east = world x
+        ev = [e for e in fleet.events() if e.kind == "geofence_clip"]
+        assert len(ev) == 1 and ev[0].data["clipped"][0] == pytest.approx(3.0)
+        fleet.land()
+    finally:
+        fleet.close()
+        group.stop()
