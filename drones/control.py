@@ -12,7 +12,7 @@ it in its ``[controller]`` table, see :func:`load_controller`).
 Safety limits a real autopilot applies are here too: position and velocity errors are clipped
 (a far setpoint gives a bounded acceleration, not a flip), tilt is limited, the collective thrust
 stays between a floor (to keep attitude authority) and the rotors' maximum, and the integrator is
-clamped and only runs where the caller says (in the air).
+clamped and only runs where the caller says (in the air) and near the setpoint (``integral_zone_m``).
 
 The rate at which :meth:`Controller.update` runs is the caller's choice (``dt`` is passed in);
 see :mod:`drones.onboard` for the relation to the physics rate.
@@ -41,6 +41,8 @@ class ControllerConfig:
     altitude_zeta: float = field(default=1.0, metadata=spec(gt=0.0, le=5.0))
     integral_gain: float = field(
         default=0.5, metadata=spec(ge=0.0, le=50.0, unit="1/s^3", doc="acceleration per m s of error"))
+    integral_zone_m: float = field(
+        default=0.1, metadata=spec(gt=0.0, le=10.0, unit="m", doc="integrate only within this error"))
     integral_limit_m_s2: float = field(default=1.5, metadata=spec(ge=0.0, le=20.0, unit="m/s^2"))
     attitude_wn_rad_s: float = field(default=18.0, metadata=spec(gt=0.0, le=200.0, unit="rad/s"))
     attitude_zeta: float = field(default=0.8, metadata=spec(gt=0.0, le=5.0))
@@ -130,7 +132,10 @@ class Controller:
         e_v = np.clip(sp_velocity - velocity, -self.config.max_velocity_error_m_s,
                       self.config.max_velocity_error_m_s)
         if self.config.integral_gain > 0.0:
-            grow = np.where(integrate[:, None], e_p * dt, 0.0)
+            # Conditional integration (anti-windup): only near the setpoint, so a large step does
+            # not wind the integrator up into a slow overshoot.
+            near = integrate[:, None] & (np.abs(e_p) < self.config.integral_zone_m)
+            grow = np.where(near, e_p * dt, 0.0)
             self.integral += grow * self.config.integral_gain
             lim = self.config.integral_limit_m_s2
             self.integral = np.clip(self.integral, -lim, lim)
