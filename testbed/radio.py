@@ -123,6 +123,7 @@ class RadioLink:
         self._heap: list[tuple[float, int, Delivery]] = []
         self._seq = itertools.count()
         self._last_delivery = np.full(self.n_vehicles, -math.inf)
+        self._last_send = -math.inf
         self._outages = [self._resolve(o) for o in config.outages]
         self._burst_start = np.full(self.n_vehicles, math.inf)
         self._burst_end = np.full(self.n_vehicles, math.inf)
@@ -156,9 +157,12 @@ class RadioLink:
         return any(v == vehicle and s <= t < e for v, s, e in self._outages)
 
     def send(self, t: float, vehicle: int, payload: Any) -> bool:
-        """Send ``payload`` to vehicle ``vehicle`` at ``t`` s; False if the packet is lost."""
+        """Send ``payload`` to vehicle ``vehicle`` at ``t`` s (non-decreasing); False if lost."""
         if not 0 <= vehicle < self.n_vehicles:
             raise IndexError(f"vehicle {vehicle} out of range 0..{self.n_vehicles - 1}")
+        if t < self._last_send - _EPS_T:
+            raise ValueError(f"time went backwards: send at {t} s after {self._last_send} s")
+        self._last_send = t
         cfg = self.config
         self.sent[vehicle] += 1
         # fixed draw order per packet, lost or not

@@ -212,6 +212,7 @@ class Vicon:
         self._rng = rng
         self._next_frame = 0  # index k of the next nominal frame, at k / rate_hz
         self._last_arrival = -math.inf
+        self._last_t = -math.inf
         self._queue: deque[ViconSamples] = deque()
         self._blackouts = self._resolve_blackouts(config.blackouts)
         self.frames_captured = 0
@@ -278,6 +279,9 @@ class Vicon:
         samples published (0 when no frame was due, or every body dropped out). Call with
         non-decreasing ``t``.
         """
+        if t < self._last_t - _EPS_T:
+            raise ValueError(f"time went backwards: update at {t} s after {self._last_t} s")
+        self._last_t = t
         if not self.due(t):
             return 0
         cfg = self.config

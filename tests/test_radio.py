@@ -122,6 +122,9 @@ def test_send_many_and_bad_vehicle():
     assert sorted((d.vehicle, d.payload) for d in got) == [(0, "a"), (1, "b"), (2, "c")]
     with pytest.raises(IndexError):
         link.send(0.0, 3, "x")
+    link.send(2.0, 0, "late")
+    with pytest.raises(ValueError, match="backwards"):
+        link.send(1.0, 0, "early")
 
 
 def test_config_errors():

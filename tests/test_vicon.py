@@ -244,6 +244,9 @@ def test_wrong_shapes_rejected():
     vicon = Vicon(ViconConfig(), 2, np.random.default_rng(0))
     with pytest.raises(ValueError, match="expected positions"):
         vicon.update(0.0, np.zeros((3, 3)), np.zeros((3, 4)))
+    vicon.update(1.0, np.zeros((2, 3)), np.tile([0.0, 0, 0, 1], (2, 1)))
+    with pytest.raises(ValueError, match="backwards"):
+        vicon.update(0.5, np.zeros((2, 3)), np.tile([0.0, 0, 0, 1], (2, 1)))
 
 
 def test_config_from_toml_table_and_errors():
