@@ -7,6 +7,8 @@ import imageio_ffmpeg
 import numpy as np
 import pybullet as p
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from testbed.camera import Camera, CameraConfig
 from testbed.timelapse import (
@@ -230,3 +232,33 @@ def test_run_pictures_one_timelapse_per_segment_and_the_video(room, tmp_path):
                 want = alpha * body + (1 - alpha) * room_px  # not the trail's colour
                 np.testing.assert_allclose(img[int(r), int(c)], want, atol=6,
                                            err_msg=f"{name} vehicle {i} step {k}")
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), k=st.integers(1, 6), fade=st.floats(0.0, 1.0))
+def test_property_compose_pastes_exposures_over_the_clean_room(seed, k, fade):
+    from testbed.camera import Frame
+    rng = np.random.default_rng(seed)
+    h, w, ids = 24, 32, [3, 7]
+    room = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    frames = []
+    for j in range(k):
+        seg = rng.choice([-1, 0, 3, 7], size=(h, w), p=[0.6, 0.2, 0.1, 0.1]).astype(np.int32)
+        rgb = room.copy()
+        veh = np.isin(seg, ids)
+        rgb[veh] = rng.integers(0, 256, (int(veh.sum()), 3), dtype=np.uint8)
+        frames.append(Frame(float(j), rgb, seg, np.zeros((h, w), np.float32), "c", 0.05, 50.0))
+    covered_all = np.all([np.isin(f.segmentation, ids) for f in frames], axis=0)
+    bg = clean_background(frames, ids)
+    np.testing.assert_array_equal(bg[~covered_all], room[~covered_all])
+    no_trails = np.full((1, 2, 2), np.nan)
+    image = compose_timelapse(frames, ids, trails=no_trails, fade=fade, caption=False)
+    anywhere = np.any([np.isin(f.segmentation, ids) for f in frames], axis=0)
+    np.testing.assert_array_equal(image[~anywhere], room[~anywhere])
+    newest = np.isin(frames[-1].segmentation, ids)
+    np.testing.assert_array_equal(image[newest], frames[-1].rgb[newest])
+    if k > 1:  # the oldest exposure, where no later one covers it, at opacity fade
+        only_first = np.isin(frames[0].segmentation, ids) & ~np.any(
+            [np.isin(f.segmentation, ids) for f in frames[1:]], axis=0) & ~covered_all
+        want = fade * frames[0].rgb[only_first] + (1 - fade) * room[only_first]
+        np.testing.assert_allclose(image[only_first], want, atol=0.51)
