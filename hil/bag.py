@@ -485,7 +485,10 @@ class BagRecorder:
 
         defs = load_msg_definitions()
         self._store = make_typestore(defs)
-        self._writer = Writer(self._path, version=BAG_VERSION, storage_plugin=StoragePlugin.MCAP)
+        try:
+            self._writer = Writer(self._path, version=BAG_VERSION, storage_plugin=StoragePlugin.MCAP)
+        except Exception as err:
+            raise BagError(f"cannot create bag {self._path}: {err}") from err
         self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         version = _project_version() if project_version is None else project_version
         t0 = clock.now() if clock is not None else (0.0 if start_time is None else float(start_time))
@@ -574,27 +577,23 @@ class BagRecorder:
         return self._count
 
     # --- the recording API --------------------------------------------------------------------
-    def record_mocap(self, data: PoseSnapshot | MocapSamples) -> int:
-        """Record motion-capture samples; returns how many were written.
+    def record_mocap(
+        self,
+        data: PoseSnapshot | MocapSamples | Sequence[str],
+        snapshot: PoseSnapshot | None = None,
+        rows: np.ndarray | None = None,
+    ) -> int:
+        """Record motion-capture samples; returns how many were written. Three forms:
 
-        A :class:`PoseSnapshot` (rows in ``names`` order) is deduplicated: a vehicle's sample is
-        written only when it is valid and its capture time is new (an occluded vehicle repeats
-        its last sample; vicon_bridge publishes nothing then). :class:`MocapSamples` rows are
-        all written.
+        - ``record_mocap(snapshot)``: a :class:`PoseSnapshot` with rows in the recorder's
+          ``names`` order, deduplicated: a vehicle's sample is written only when it is valid and
+          its capture time is new (an occluded vehicle repeats its last sample; vicon_bridge
+          publishes nothing then);
+        - ``record_mocap(names, snapshot, rows=None)``: the same with the snapshot's rows labelled
+          by ``names``; ``rows`` (indices) says which rows carry a new sample (default: dedupe);
+        - ``record_mocap(MocapSamples(...))``: every row written as given.
         """
-        if isinstance(data, PoseSnapshot):
-            cap = self._ns_array(data.capture_times, "capture_times", allow_nan=True)
-            valid = np.asarray(data.valid, dtype=bool) & (cap >= 0)
-            new = valid & (cap != self._last_capture_ns)
-            rows = np.flatnonzero(new)
-            if rows.size == 0:
-                return 0
-            names = [self._names[i] for i in rows]
-            pos = np.asarray(data.positions, dtype=float)[rows]
-            quat = np.asarray(data.quaternions, dtype=float)[rows]
-            cap_ns = cap[rows]
-            arr_ns = self._ns_array(np.asarray(data.arrival_times, dtype=float)[rows], "arrival_times")
-        elif isinstance(data, MocapSamples):
+        if isinstance(data, MocapSamples):
             names = list(data.names)
             pos = np.asarray(data.positions, dtype=float).reshape(-1, 3)
             quat = np.asarray(data.quaternions, dtype=float).reshape(-1, 4)
@@ -607,7 +606,36 @@ class BagRecorder:
                 raise BagError(f"{self._path}: mocap samples of unknown vehicles {unknown}; "
                                f"the bag records {list(self._names)}")
         else:
-            raise TypeError(f"record_mocap takes a PoseSnapshot or MocapSamples, not {type(data).__name__}")
+            if isinstance(data, PoseSnapshot):
+                snap, labels = data, self._names
+            elif snapshot is not None:
+                snap, labels = snapshot, tuple(data)
+            else:
+                raise TypeError("record_mocap takes a PoseSnapshot, MocapSamples, or (names, snapshot, rows)")
+            unknown = sorted(set(labels) - set(self._index))
+            if unknown:
+                raise BagError(f"{self._path}: mocap of unknown vehicles {unknown}; "
+                               f"the bag records {list(self._names)}")
+            if len(labels) != len(np.asarray(snap.valid).reshape(-1)):
+                raise BagError(f"{self._path}: {len(labels)} names for a snapshot of "
+                               f"{len(np.asarray(snap.valid).reshape(-1))} rows")
+            idx = np.array([self._index[n] for n in labels], dtype=np.int64)
+            cap = self._ns_array(snap.capture_times, "capture_times", allow_nan=True)
+            valid = np.asarray(snap.valid, dtype=bool).reshape(-1) & (cap >= 0)
+            if rows is None:
+                take = valid & (cap != self._last_capture_ns[idx])
+            else:
+                take = np.zeros(len(labels), dtype=bool)
+                take[np.asarray(rows, dtype=np.int64)] = True
+                take &= valid
+            sel = np.flatnonzero(take)
+            if sel.size == 0:
+                return 0
+            names = [labels[i] for i in sel]
+            pos = np.asarray(snap.positions, dtype=float)[sel]
+            quat = np.asarray(snap.quaternions, dtype=float)[sel]
+            cap_ns = cap[sel]
+            arr_ns = self._ns_array(np.asarray(snap.arrival_times, dtype=float)[sel], "arrival_times")
         values = np.ascontiguousarray(np.hstack([pos, quat]), dtype="<f8").tobytes()
         with self._writing():
             prefix = self._fast_tf.prefix
@@ -701,8 +729,14 @@ class BagRecorder:
             self._write(f"/{vehicle}/plan", ns, self._store.serialize_cdr(msg, _PLAN))
 
     def record_event(self, event: SafetyEvent | InfeasibleEvent) -> None:
-        """Record a safety event (``hil.interface.SafetyEvent``) or an :class:`InfeasibleEvent`."""
+        """Record a safety event (``hil.interface.SafetyEvent``) or an :class:`InfeasibleEvent`
+        (a SafetyEvent of kind ``"infeasible:<reason>"`` is recorded as an InfeasibleEvent)."""
         ns = self._ns(event.time)
+        if isinstance(event, SafetyEvent) and event.kind.startswith("infeasible:"):
+            # the run loop's planner events, reported as SafetyEvent(kind="infeasible:<reason>")
+            event = InfeasibleEvent(event.time, event.vehicle, str(event.data.get("stage", "planner")),
+                                    event.kind.split(":", 1)[1], event.detail,
+                                    int(event.data.get("iteration", 0)))
         if isinstance(event, SafetyEvent):
             msg = self._store.types[_SAFETY](
                 header=_stamp(self._store, ns), vehicle=event.vehicle, kind=event.kind,
@@ -740,40 +774,67 @@ class BagRecorder:
     def record_truth(
         self,
         time_s: float,
+        names: Sequence[str],
         positions: np.ndarray,
-        quaternions: np.ndarray,
+        quaternions: np.ndarray | None = None,
         velocities: np.ndarray | None = None,
         angular_velocities: np.ndarray | None = None,
-        contacts: Iterable[Contact] = (),
+        contacts: Iterable[Contact | dict] = (),
     ) -> None:
-        """Record the simulator's ground truth at ``time_s`` (rows in ``names`` order; world
-        frame, m, xyzw, m/s, rad/s) and any contacts. Only for a recorder made with
+        """Record the simulator's ground truth at ``time_s`` for the vehicles ``names`` (rows of
+        the arrays): ``positions`` (N, 3) m, ``quaternions`` (N, 4) xyzw, ``velocities`` and
+        ``angular_velocities`` (N, 3) m/s and rad/s, world frame. What is not given is logged as
+        NaN (not known), never as a made-up value. Only for a recorder made with
         ``simulated=True``: a real flight has no ground truth."""
         if not self._simulated:
             raise BagError(f"{self._path}: ground truth recorded in a bag of a non-simulated run")
-        n = len(self._names)
-        p = np.asarray(positions, dtype=float).reshape(n, 3)
-        q = np.asarray(quaternions, dtype=float).reshape(n, 4)
-        v = np.zeros((n, 3)) if velocities is None else np.asarray(velocities, dtype=float).reshape(n, 3)
-        w = (np.zeros((n, 3)) if angular_velocities is None
-             else np.asarray(angular_velocities, dtype=float).reshape(n, 3))
-        values = np.ascontiguousarray(np.hstack([p, q, v, w]), dtype="<f8").tobytes()
+        labels = tuple(names)
+        unknown = sorted(set(labels) - set(self._index))
+        if unknown:
+            raise BagError(f"{self._path}: truth of unknown vehicles {unknown}")
+        n = len(labels)
+
+        def arr(x: Any, k: int) -> np.ndarray:
+            return np.full((n, k), np.nan) if x is None else np.asarray(x, dtype=float).reshape(n, k)
+
+        values = np.ascontiguousarray(
+            np.hstack([arr(positions, 3), arr(quaternions, 4), arr(velocities, 3),
+                       arr(angular_velocities, 3)]), dtype="<f8").tobytes()
         ns = self._ns(time_s)
-        contact_raws = []
+        contact_raws = self._contact_raws(contacts)
+        with self._writing():
+            for i, name in enumerate(labels):
+                raw = self._fast_truth[name].pack(ns, values[104 * i : 104 * i + 104])
+                self._write_conn(self._conns[f"/truth/{name}/state"], ns, raw)
+            for cns, raw in contact_raws:
+                self._write(TOPIC_CONTACTS, cns, raw)
+
+    def record_contacts(self, contacts: Iterable[Contact | dict]) -> None:
+        """Record physics contacts (simulated runs only): :class:`Contact` objects or dicts with
+        ``time`` s and ``bodies`` (two names), optionally ``position`` (3,) m and ``normal_force`` N
+        (NaN when not given)."""
+        if not self._simulated:
+            raise BagError(f"{self._path}: contacts recorded in a bag of a non-simulated run")
+        raws = self._contact_raws(contacts)
+        with self._writing():
+            for cns, raw in raws:
+                self._write(TOPIC_CONTACTS, cns, raw)
+
+    def _contact_raws(self, contacts: Iterable[Contact | dict]) -> list[tuple[int, Any]]:
+        out = []
         for c in contacts:
+            if isinstance(c, dict):
+                bodies = list(c.get("bodies", (c.get("body_a", ""), c.get("body_b", ""))))
+                c = Contact(float(c["time"]), str(bodies[0]), str(bodies[1]) if len(bodies) > 1 else "",
+                            tuple(c.get("position", (math.nan,) * 3)), float(c.get("normal_force", math.nan)))
             cns = self._ns(c.time)
             msg = self._store.types[_CONTACT](
                 header=_stamp(self._store, cns), body_a=c.body_a, body_b=c.body_b,
                 position=self._store.types["geometry_msgs/msg/Point"](*map(float, c.position)),
                 normal_force=float(c.normal_force),
             )
-            contact_raws.append((cns, self._store.serialize_cdr(msg, _CONTACT)))
-        with self._writing():
-            for i, name in enumerate(self._names):
-                raw = self._fast_truth[name].pack(ns, values[104 * i : 104 * i + 104])
-                self._write_conn(self._conns[f"/truth/{name}/state"], ns, raw)
-            for cns, raw in contact_raws:
-                self._write(TOPIC_CONTACTS, cns, raw)
+            out.append((cns, self._store.serialize_cdr(msg, _CONTACT)))
+        return out
 
     def flush(self) -> None:
         """Close the pending chunk and hand everything written so far to the OS (and the disk)."""
