@@ -120,6 +120,8 @@ class RadioLink:
         self.n_vehicles = int(n_vehicles)
         self.names = tuple(names) if names is not None else None
         self._rng = rng
+        # each vehicle's bursts on its own stream: queries never shift any other draw
+        self._burst_rngs = rng.spawn(self.n_vehicles) if config.burst_rate_hz > 0.0 else []
         self._heap: list[tuple[float, int, Delivery]] = []
         self._seq = itertools.count()
         self._last_delivery = np.full(self.n_vehicles, -math.inf)
@@ -128,9 +130,9 @@ class RadioLink:
         self._burst_start = np.full(self.n_vehicles, math.inf)
         self._burst_end = np.full(self.n_vehicles, math.inf)
         if config.burst_rate_hz > 0.0:
-            self._burst_start = rng.exponential(1.0 / config.burst_rate_hz, self.n_vehicles)
-            self._burst_end = self._burst_start + rng.exponential(config.burst_mean_s,
-                                                                  self.n_vehicles)
+            for i, g in enumerate(self._burst_rngs):
+                self._burst_start[i] = g.exponential(1.0 / config.burst_rate_hz)
+                self._burst_end[i] = self._burst_start[i] + g.exponential(config.burst_mean_s)
         self.sent = np.zeros(self.n_vehicles, dtype=np.int64)
         self.lost = np.zeros(self.n_vehicles, dtype=np.int64)
 
@@ -145,12 +147,16 @@ class RadioLink:
         return o.vehicle, o.start_s, o.end_s
 
     def link_down(self, t: float, vehicle: int) -> bool:
-        """True when vehicle ``vehicle``'s link is in a loss burst or an outage at ``t``."""
+        """True when vehicle ``vehicle``'s link is in a loss burst or an outage at ``t``.
+
+        A query of the present (non-decreasing times); each vehicle's bursts have their own
+        random stream, so asking never changes what is lost."""
         if self.config.burst_rate_hz > 0.0:
             while self._burst_end[vehicle] <= t:
-                self._burst_start[vehicle] = self._burst_end[vehicle] + self._rng.exponential(
+                g = self._burst_rngs[vehicle]
+                self._burst_start[vehicle] = self._burst_end[vehicle] + g.exponential(
                     1.0 / self.config.burst_rate_hz)
-                self._burst_end[vehicle] = self._burst_start[vehicle] + self._rng.exponential(
+                self._burst_end[vehicle] = self._burst_start[vehicle] + g.exponential(
                     self.config.burst_mean_s)
             if self._burst_start[vehicle] <= t < self._burst_end[vehicle]:
                 return True

@@ -210,6 +210,9 @@ class Vicon:
         self.n_bodies = int(n_bodies)
         self.names = tuple(names) if names is not None else None
         self._rng = rng
+        # each body's burst process draws from its own stream, so when and how often it is
+        # queried (occluded() may be called by anyone) never shifts any other draw
+        self._occ_rngs = rng.spawn(self.n_bodies) if config.occlusion_rate_hz > 0.0 else []
         self._next_frame = 0  # index k of the next nominal frame, at k / rate_hz
         self._last_arrival = -math.inf
         self._last_t = -math.inf
@@ -221,9 +224,9 @@ class Vicon:
         self._occ_start = np.full(self.n_bodies, math.inf)
         self._occ_end = np.full(self.n_bodies, math.inf)
         if config.occlusion_rate_hz > 0.0:
-            self._occ_start = rng.exponential(1.0 / config.occlusion_rate_hz, self.n_bodies)
-            self._occ_end = self._occ_start + rng.exponential(config.occlusion_mean_s,
-                                                              self.n_bodies)
+            for i, g in enumerate(self._occ_rngs):
+                self._occ_start[i] = g.exponential(1.0 / config.occlusion_rate_hz)
+                self._occ_end[i] = self._occ_start[i] + g.exponential(config.occlusion_mean_s)
 
     def _resolve_blackouts(self, blackouts: tuple[ViconBlackout, ...]) -> np.ndarray:
         rows = []
@@ -251,7 +254,11 @@ class Vicon:
         return t + _EPS_T >= self.next_frame_time
 
     def occluded(self, t: float) -> np.ndarray:
-        """(N,) bool: which bodies are inside an occlusion burst or a blackout at ``t``."""
+        """(N,) bool: which bodies are inside an occlusion burst or a blackout at ``t``.
+
+        A query of the present: the burst processes move forward to ``t`` (ask with
+        non-decreasing times; each body has its own random stream, so asking never changes the
+        samples)."""
         self._advance_occlusions(t)
         hidden = (self._occ_start <= t) & (t < self._occ_end)
         for index, start, end in self._blackouts:
@@ -263,14 +270,11 @@ class Vicon:
         rate = self.config.occlusion_rate_hz
         if rate <= 0.0:
             return
-        while True:
-            past = self._occ_end <= t
-            n = int(np.count_nonzero(past))
-            if n == 0:
-                return
-            self._occ_start[past] = self._occ_end[past] + self._rng.exponential(1.0 / rate, n)
-            self._occ_end[past] = self._occ_start[past] + self._rng.exponential(
-                self.config.occlusion_mean_s, n)
+        for i in np.flatnonzero(self._occ_end <= t):  # rare: only bodies whose burst ended
+            g = self._occ_rngs[i]
+            while self._occ_end[i] <= t:
+                self._occ_start[i] = self._occ_end[i] + g.exponential(1.0 / rate)
+                self._occ_end[i] = self._occ_start[i] + g.exponential(self.config.occlusion_mean_s)
 
     def update(self, t: float, positions: np.ndarray, quaternions: np.ndarray) -> int:
         """Offer the true poses at simulated time ``t`` s; capture a frame if one is due.

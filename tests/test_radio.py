@@ -105,6 +105,21 @@ def test_same_seed_same_link_different_seed_different():
     assert runs[0] != runs[2]
 
 
+def test_querying_the_link_does_not_change_what_is_lost():
+    cfg = RadioConfig(burst_rate_hz=2.0, burst_mean_s=0.1, loss_probability=0.05)
+    a = stream(RadioLink(cfg, 3, np.random.default_rng(6)), 3.0, 50.0, 3)
+    nosy = RadioLink(cfg, 3, np.random.default_rng(6))
+    got = []
+    for k in range(150):
+        t = k / 50.0
+        nosy.link_down(t, (k * 7) % 3)  # someone asks about one vehicle, now
+        for i in range(3):
+            nosy.send(t, i, (i, k))
+        got.extend(nosy.deliver(t))
+    got.extend(nosy.deliver(100.0))
+    assert got == a
+
+
 def test_payload_passes_through_untouched():
     link = RadioLink(RadioConfig(**CLEAN), 1, np.random.default_rng(0))
     payload = {"position": np.array([1.0, 2.0, 3.0])}

@@ -232,6 +232,21 @@ def test_same_seed_same_samples_different_seed_different_noise():
     assert not np.array_equal(a.positions[:n], c.positions[:n])
 
 
+def test_querying_occlusions_does_not_change_the_samples():
+    cfg = ViconConfig(occlusion_rate_hz=2.0, occlusion_mean_s=0.05)
+    a = run(Vicon(cfg, 3, np.random.default_rng(5)), 2.0)
+    nosy = Vicon(cfg, 3, np.random.default_rng(5))
+    p, q = np.zeros((3, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (3, 1))
+    for k in range(480):
+        t = k / PHYSICS_HZ
+        if k % 7 == 3:
+            nosy.occluded(t - 0.001)  # someone asks, at odd times, between the frames
+        nosy.update(t, p, q)
+    b = nosy.arrived(100.0)
+    np.testing.assert_array_equal(a.positions, b.positions)
+    np.testing.assert_array_equal(a.vehicle, b.vehicle)
+
+
 def test_latest_picks_newest_sample_per_body():
     vicon = Vicon(ViconConfig(**QUIET), 3, np.random.default_rng(0))
     s = run(vicon, 0.5)
