@@ -20,6 +20,9 @@ from hil.ideal import IdealConfig, IdealFleet
 from hil.interface import Fleet, FleetError, LinkState, SetpointBatch
 from hil.mavsdk import MavsdkConfig, MavsdkFleet, VehicleLink
 from hil.px4_emulator import Px4EmulatorGroup, free_udp_ports
+from hil.sim import make_sim_fleet
+from testbed.lab import LabConfig
+from testbed.world import VehicleStart, WorldConfig
 from testbed.vicon import ViconBlackout, ViconConfig
 
 START = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 0.0]])
@@ -81,7 +84,7 @@ def out_and_back(fleet: Fleet, rate_hz: float = 30.0, leg_s: float = 1.5) -> np.
     return fleet.poses().positions.copy(), hover
 
 
-def test_same_experiment_through_mavsdk_and_ideal_backends():
+def test_same_experiment_through_mavsdk_simulation_and_ideal_backends():
     group, ports = _group()
     fleet = _fleet(group, ports)
     try:
@@ -95,11 +98,21 @@ def test_same_experiment_through_mavsdk_and_ideal_backends():
     finally:
         fleet.close()
         group.stop()
+    sim, _truth = make_sim_fleet(LabConfig(world=WorldConfig(vehicles=tuple(
+        VehicleStart(nm, tuple(p)) for nm, p in zip(NAMES, START)))), seed=11)
+    try:
+        sim.clock.sleep(0.2)
+        final_sim, hover_sim = out_and_back(sim)
+        sim.land()
+    finally:
+        sim.close()
     ideal = IdealFleet(NAMES, START, IdealConfig())
     final_ideal, hover_ideal = out_and_back(ideal)
-    # Both complete and end back at their hover points, and agree with each other.
+    # All complete and end back at their hover points, and agree with each other.
     assert np.linalg.norm(final_mav - hover_mav, axis=1).max() < 0.05
+    assert np.linalg.norm(final_sim - hover_sim, axis=1).max() < 0.05
     assert np.linalg.norm(final_ideal - hover_ideal, axis=1).max() < 0.01
+    assert np.linalg.norm(final_mav - final_sim, axis=1).max() < 0.10
     assert np.linalg.norm(final_mav - final_ideal, axis=1).max() < 0.10
 
 
