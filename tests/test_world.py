@@ -1,0 +1,138 @@
+"""The PyBullet world: no damping, forces re-applied, per-rotor forces equal to their wrench,
+rotor drag torque, determinism, contact episodes and the configuration checks."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pybullet as p
+import pytest
+
+from drones.config import ConfigError, from_table
+from drones.model import GRAVITY, load_vehicle
+from testbed.world import BarConfig, VehicleStart, World, WorldConfig
+
+
+def _world(starts, model=None, **kw) -> World:
+    return World(WorldConfig(vehicles=tuple(starts), **kw), model=model)
+
+
+def test_free_fall_is_exact_and_spin_is_undamped():
+    model = dataclasses.replace(load_vehicle("px4_250"), drag_coefficients_n_s_m=(0.0, 0.0, 0.0))
+    w = _world([VehicleStart("a", (0, 0, 2.0))], model=model)
+    z0 = w.positions[0, 2]
+    # spin about the principal z axis and drift sideways: with zero damping both persist
+    p.resetBaseVelocity(w.bodies[0], [0.3, 0.0, 0.0], [0.0, 0.0, 2.0], physicsClientId=w.client_id)
+    w._read_states()
+    n = 120
+    for _ in range(n):
+        w.step(np.zeros((1, 4)), np.zeros(1, dtype=bool))
+    t = n * w.dt
+    # semi-implicit Euler: z_n = z0 - g dt^2 n (n+1) / 2
+    expected = z0 - GRAVITY * w.dt**2 * n * (n + 1) / 2
+    assert abs(w.positions[0, 2] - expected) < 1e-9
+    assert abs(w.velocities[0, 2] + GRAVITY * t) < 1e-9
+    assert abs(w.velocities[0, 0] - 0.3) < 1e-12
+    assert abs(w.angular_velocities[0, 2] - 2.0) < 1e-9
+    w.close()
+
+
+def test_hover_speed_balances_gravity_and_yaw_torque_has_the_rotor_drag_sign():
+    model = load_vehicle("px4_250")
+    w = _world([VehicleStart("a", (0, 0, 1.0))], model=model)
+    wh = model.hover_rotor_speed_rad_s
+    w.motors.speeds[:] = wh
+    for _ in range(48):
+        w.step(np.full((1, 4), wh), np.ones(1, dtype=bool))
+    assert np.abs(w.velocities[0]).max() < 1e-9
+    assert np.abs(w.angular_velocities[0]).max() < 1e-9
+    # counter-clockwise rotors (spin +1) faster: their drag turns the body clockwise (yaw rate < 0)
+    spins = np.array(model.rotor_spins)
+    cmd = np.where(spins > 0, wh * 1.05, wh * 0.95)[None]
+    for _ in range(24):
+        w.step(cmd, np.ones(1, dtype=bool))
+    assert w.angular_velocities[0, 2] < -0.05
+    assert np.abs(w.angular_velocities[0, :2]).max() < 1e-6
+    w.close()
+
+
+def test_per_rotor_forces_and_resultant_wrench_give_the_same_motion():
+    model = load_vehicle("px4_250")
+    rng = np.random.default_rng(0)
+    cmds = model.hover_rotor_speed_rad_s * (1.0 + 0.05 * rng.standard_normal((240, 2, 4)))
+    traj = {}
+    for mode in ("per_rotor", "wrench"):
+        w = _world([VehicleStart("a", (0, 0, 1.0)), VehicleStart("b", (1, 0, 1.0), 0.7)],
+                   rotor_forces=mode)
+        out = []
+        for c in cmds:
+            w.step(c, np.ones(2, dtype=bool))
+            out.append(np.hstack([w.positions, w.quaternions]))
+        traj[mode] = np.array(out)
+        w.close()
+    moved = np.abs(traj["per_rotor"][-1] - traj["per_rotor"][0]).max()
+    assert moved > 0.05  # the commands really tumble the vehicles
+    assert np.abs(traj["per_rotor"] - traj["wrench"]).max() < 1e-6
+
+
+def test_motor_lag_in_the_world_is_first_order():
+    model = load_vehicle("px4_250")
+    w = _world([VehicleStart("a", (0, 0, 0))], model=model)
+    k = int(round(model.motor_time_constant_s / w.dt))
+    for _ in range(k):
+        w.step(np.full((1, 4), 1000.0), np.ones(1, dtype=bool))
+    expected = 1000.0 * (1 - np.exp(-k * w.dt / model.motor_time_constant_s))
+    assert np.allclose(w.motors.speeds, expected)
+    w.close()
+
+
+def test_resting_on_floor_is_not_a_collision_a_drop_is_and_a_bar_hit_names_the_bar():
+    bars = (BarConfig((1.0, 0.0), radius_m=0.03, name="pole"),)
+    w = _world([VehicleStart("rest", (-1.0, 0, 0)), VehicleStart("drop", (0.0, 1.0, 1.5)),
+                VehicleStart("ram", (0.5, 0.0, 0.8))], bars=bars)
+    p.resetBaseVelocity(w.bodies[2], [1.5, 0.0, 0.0], [0, 0, 0], physicsClientId=w.client_id)
+    w._read_states()
+    for _ in range(240):
+        w.step(np.zeros((3, 4)), np.zeros(3, dtype=bool))
+    col = w.truth.collisions()
+    kinds = {(c.body_a, c.body_b): c for c in col}
+    assert ("drop", "floor") in kinds
+    assert kinds[("drop", "floor")].impact_speed_m_s == pytest.approx(np.sqrt(2 * GRAVITY * 1.5), rel=0.05)
+    assert ("ram", "pole") in kinds and kinds[("ram", "pole")].kind == "vehicle-bar"
+    assert 0.0 < kinds[("ram", "pole")].start_time < 0.5
+    assert not any(c.body_a == "rest" for c in col)
+    resting = [c for c in w.truth.contacts if c.body_a == "rest"]
+    assert len(resting) == 1 and resting[0].end_time is None  # one episode, still touching
+    w.close()
+
+
+def test_same_commands_give_identical_states():
+    rng = np.random.default_rng(1)
+    cmds = 900.0 + 50 * rng.standard_normal((120, 2, 4))
+    runs = []
+    for _ in range(2):
+        w = _world([VehicleStart("a", (0, 0, 0)), VehicleStart("b", (0.4, 0, 0))])
+        for c in cmds:
+            w.step(c, np.ones(2, dtype=bool))
+        runs.append(w.truth.history().positions)
+        w.close()
+    assert np.array_equal(runs[0], runs[1])
+
+
+def test_configuration_errors_name_the_key_and_range():
+    with pytest.raises(ConfigError, match=r"exp.toml: world.physics_hz: .*>= 60"):
+        from_table(WorldConfig, {"physics_hz": 10.0}, "exp.toml", "world")
+    with pytest.raises(ConfigError, match=r"world.bars\[0\].radius_m"):
+        from_table(WorldConfig, {"bars": [{"position_m": [0, 0], "radius_m": -1.0}]}, "exp.toml", "world")
+    with pytest.raises(ConfigError, match="hi_m"):
+        from_table(WorldConfig, {"room": {"lo_m": [0, 0, 0], "hi_m": [-1, 1, 1]}}, "exp.toml", "world")
+    with pytest.raises(ConfigError, match="unique"):
+        from_table(WorldConfig, {"vehicles": [{"name": "a", "position_m": [0, 0, 0]},
+                                              {"name": "a", "position_m": [1, 0, 0]}]}, "exp.toml", "world")
+    cfg = from_table(WorldConfig, {"vehicle": "crazyflie2", "bars": [{"position_m": [0.8, 0.8]}],
+                                   "vehicles": [{"name": "cf1", "position_m": [0, 0, 0]}]}, "exp.toml")
+    w = World(cfg)
+    assert w.model.name == "crazyflie2" and w.names == ("cf1",)
+    assert w.body_names[w.bars[0]] == "bar0"
+    w.close()
