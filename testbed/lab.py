@@ -115,6 +115,7 @@ class Lab:
         seed: int | None = None,
         rng: np.random.Generator | None = None,
         starts: Sequence[VehicleStart] | None = None,
+        client_id: int | None = None,
     ) -> None:
         self.config = config or LabConfig()
         if rng is None:
@@ -122,7 +123,7 @@ class Lab:
         self.rng = rng
         r_vicon, r_radio, r_mocap, r_imu = rng.spawn(4)
         c = self.config
-        self.world = World(c.world, starts=starts)
+        self.world = World(c.world, starts=starts, client_id=client_id)
         self.names = self.world.names
         self.n = self.world.n
         self.model = self.world.model
