@@ -39,7 +39,7 @@ class EstimatorConfig:
     position_bandwidth_rad_s: float = field(default=8.0, metadata=spec(gt=0.0, le=100.0, unit="rad/s"))
     position_zeta: float = field(default=0.9, metadata=spec(gt=0.0, le=5.0))
     attitude_gain_1_s: float = field(default=5.0, metadata=spec(gt=0.0, le=100.0, unit="1/s"))
-    gyro_bias_gain_1_s: float = field(default=0.5, metadata=spec(ge=0.0, le=10.0, unit="1/s"))
+    gyro_bias_gain_1_s2: float = field(default=2.0, metadata=spec(ge=0.0, le=50.0, unit="1/s^2"))
     degraded_after_s: float = field(default=0.25, metadata=spec(gt=0.0, le=10.0, unit="s"))
     recover_samples: int = field(default=3, metadata=spec(ge=1, le=100))
     history_s: float = field(default=0.5, metadata=spec(gt=0.0, le=5.0, unit="s"))
@@ -184,9 +184,9 @@ class Estimator:
         first = ~self.initialised[veh]
         self.velocity[veh[first]] = 0.0
         self._corr[veh] = exp_so3(ka * e_r) @ self._corr[veh]
-        if c.gyro_bias_gain_1_s > 0.0:
+        if c.gyro_bias_gain_1_s2 > 0.0:
             body_err = np.einsum("nji,nj->ni", r_then, e_r)
-            kb = np.where(reset, 0.0, c.gyro_bias_gain_1_s * step)[:, None]
+            kb = np.where(reset, 0.0, c.gyro_bias_gain_1_s2 * step)[:, None]
             self.gyro_bias[veh] -= kb * body_err
         self.initialised[veh] = True
         self.since_gap[veh] = np.where(reset, 1, self.since_gap[veh] + 1)

@@ -1,0 +1,94 @@
+"""The SE(3) controller: hover equilibrium, restoring torques, limits, vectorisation, and the
+limits honoured in flight (tilt on a far setpoint, descent without position)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from drones.config import ConfigError
+from drones.control import Controller, ControllerConfig, load_controller
+from drones.model import load_vehicle
+from drones.rotations import exp_so3
+from testbed.lab import Lab, LabConfig
+from testbed.vicon import ViconConfig
+from testbed.world import VehicleStart, WorldConfig
+
+MODEL = load_vehicle("px4_250")
+
+
+def _update(ctrl, p, v, R, w, pd, vd=None, ad=None, yaw=None):
+    n = len(p)
+    z = np.zeros((n, 3))
+    return ctrl.update(p, v, R, w, pd, z if vd is None else vd, z if ad is None else ad,
+                       np.zeros(n) if yaw is None else yaw, 1 / 240, np.zeros(n, dtype=bool))
+
+
+def test_hover_equilibrium_gives_equal_rotor_thrusts():
+    c = Controller(MODEL, 1)
+    f = _update(c, np.zeros((1, 3)), np.zeros((1, 3)), np.eye(3)[None], np.zeros((1, 3)), np.zeros((1, 3)))
+    assert np.allclose(f, MODEL.weight_n / 4)
+
+
+def test_errors_give_restoring_commands():
+    c = Controller(MODEL, 1)
+    A = MODEL.allocation_matrix
+    # rolled right (positive roll about x): torque about x must be negative
+    R = exp_so3(np.array([[0.2, 0.0, 0.0]]))
+    w = A @ _update(c, np.zeros((1, 3)), np.zeros((1, 3)), R, np.zeros((1, 3)), np.zeros((1, 3)))[0]
+    assert w[1] < 0
+    # setpoint ahead in +x: pitch the nose down (positive torque about y) from level
+    w = A @ _update(c, np.zeros((1, 3)), np.zeros((1, 3)), np.eye(3)[None], np.zeros((1, 3)),
+                    np.array([[0.5, 0, 0]]))[0]
+    assert w[2] > 0
+    # below the setpoint: more than hover thrust; yaw setpoint +: positive yaw torque
+    w = A @ _update(c, np.zeros((1, 3)), np.zeros((1, 3)), np.eye(3)[None], np.zeros((1, 3)),
+                    np.array([[0, 0, 0.3]]), yaw=np.array([0.5]))[0]
+    assert w[0] > MODEL.weight_n and w[3] > 0
+
+
+def test_vectorised_update_equals_one_vehicle_at_a_time():
+    rng = np.random.default_rng(2)
+    n = 50
+    p, v, pd, vd, ad = (rng.normal(0, 0.5, (n, 3)) for _ in range(5))
+    R = exp_so3(rng.normal(0, 0.3, (n, 3)))
+    w = rng.normal(0, 0.5, (n, 3))
+    yaw = rng.uniform(-3, 3, n)
+    batch = _update(Controller(MODEL, n), p, v, R, w, pd, vd, ad, yaw)
+    one = np.vstack([_update(Controller(MODEL, 1), p[i:i + 1], v[i:i + 1], R[i:i + 1], w[i:i + 1],
+                             pd[i:i + 1], vd[i:i + 1], ad[i:i + 1], yaw[i:i + 1]) for i in range(n)])
+    assert np.allclose(batch, one, rtol=1e-12, atol=1e-12)
+
+
+def test_vehicle_tuning_from_file_and_overrides_are_validated():
+    assert load_controller("crazyflie2").attitude_wn_rad_s == pytest.approx(9.0)
+    assert load_controller("px4_250", {"max_tilt_deg": 20.0}).max_tilt_deg == 20.0
+    with pytest.raises(ConfigError, match="max_tilt_deg"):
+        load_controller("px4_250", {"max_tilt_deg": 95.0})
+
+
+def test_far_setpoint_flies_within_tilt_and_acceleration_limits():
+    cfg = LabConfig(world=WorldConfig(vehicles=(VehicleStart("a", (-2.0, 0, 0)),)),
+                    vicon=ViconConfig(dropout_probability=0.0, occlusion_rate_hz=0.0),
+                    controller=load_controller("px4_250", {"max_tilt_deg": 25.0}))
+    lab = Lab(cfg, seed=0)
+    lab.advance_to(0.2)
+    lab.arm()
+    lab.takeoff(1.0)
+    lab.advance_to(4.5)
+    t0 = lab.time
+    goal = lab.truth.state().positions + [[4.0, 0.0, 0.0]]
+    while lab.time < t0 + 6.0:
+        if int(round(lab.time / lab.dt)) % 12 == 0:
+            lab.send_setpoints(goal)
+        lab.step()
+    h = lab.truth.history()
+    sel = h.times > t0
+    q = h.quaternions[sel, 0]
+    tilt = np.degrees(np.arccos(np.clip(1 - 2 * (q[:, 0] ** 2 + q[:, 1] ** 2), -1, 1)))
+    assert tilt.max() < 25.0 + 3.0  # the attitude loop overshoots the limit by little
+    assert tilt.max() > 15.0  # and does use it
+    assert np.linalg.norm(h.positions[-1, 0] - goal[0]) < 0.05
+    z = h.positions[sel, 0, 2]
+    assert np.abs(z - goal[0, 2]).max() < 0.1  # altitude kept while accelerating hard
+    lab.close()

@@ -1,0 +1,97 @@
+"""The onboard estimator with late poses: predicts to the present, health, resets, bias."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from drones.estimator import Estimator, EstimatorConfig
+from drones.model import GRAVITY
+
+DT = 1 / 240
+
+
+def _fly(est: Estimator, t0: float, seconds: float, vel: np.ndarray, latency: float = 0.01,
+         gyro_bias=None, every: int = 2, gap=None, noise: float = 0.0, rng=None, offset=None):
+    """Truth: constant velocity ``vel`` (p = vel t), level attitude; perfect IMU (plus a gyro
+    bias); a pose captured every ``every`` steps (none in ``gap``) and fused ``latency`` s later.
+    Returns the true positions at the end, t0 + seconds."""
+    n = est.n
+    accel = np.tile([0.0, 0.0, GRAVITY], (n, 1))  # specific force of unaccelerated flight
+    gyro = np.zeros((n, 3)) if gyro_bias is None else np.tile(gyro_bias, (n, 1))
+    q = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
+    k0 = int(round(t0 / DT))
+    k_end = k0 + int(round(seconds / DT))
+    pending = []
+    for k in range(k0 + 1, k_end + 1):
+        t = k * DT
+        est.predict(t, gyro, accel)
+        if k % every == 0 and not (gap and gap[0] <= t < gap[1]):
+            z = vel * t + (rng.normal(0, noise, (n, 3)) if noise else 0.0)
+            pending.append((t + latency, t, z))
+        while pending and pending[0][0] <= t + 1e-9:
+            _, tc, z = pending.pop(0)
+            est.fuse(t, np.arange(n), np.full(n, tc), z, q)
+    return vel * (k_end * DT)
+
+
+def test_present_estimate_not_the_late_pose():
+    est = Estimator(2, DT)
+    vel = np.array([[1.0, 0.0, 0.0], [0.0, -0.5, 0.2]])
+    truth = _fly(est, 0.0, 3.0, vel, latency=0.030)
+    err = np.linalg.norm(est.position - truth, axis=1)
+    # a filter that took the late pose for the present would be off by v * latency (30 mm)
+    assert err.max() < 0.002
+    assert np.allclose(est.velocity, vel, atol=0.01)
+    assert not est.degraded(3.0).any()
+    assert np.allclose(est.mean_latency(), 0.030, atol=DT)
+
+
+def test_health_before_first_pose_on_a_gap_and_after_recovery():
+    cfg = EstimatorConfig(degraded_after_s=0.25, recover_samples=3)
+    vel = np.array([[0.5, 0.0, 0.0]])
+    est = Estimator(1, DT, cfg)
+    assert est.degraded(0.0).all()
+    _fly(est, 0.0, 1.0, vel)
+    assert not est.degraded(1.0).any()
+    _fly(est, 1.0, 0.2, vel, gap=(1.0, 9.0))
+    assert not est.degraded(1.2).any()  # 0.2 s without poses: still fine
+    _fly(est, 1.2, 0.1, vel, gap=(1.0, 9.0))
+    assert est.degraded(1.3).all()  # 0.3 s: degraded
+    _fly(est, 1.3, 0.02, vel)  # poses return, fewer than recover_samples fused
+    assert est.degraded(1.32).all()
+    _fly(est, 1.32, 0.05, vel)
+    assert not est.degraded(1.37).any()
+
+
+def test_first_pose_after_a_long_gap_resets_position():
+    est = Estimator(1, DT, EstimatorConfig(degraded_after_s=0.25))
+    vel = np.array([[0.4, 0.0, 0.0]])
+    _fly(est, 0.0, 1.0, vel)
+    _fly(est, 1.0, 0.5, vel, gap=(1.0, 1.5))
+    est.position += [[0.5, 0.0, 0.0]]  # dead-reckoning error accumulated in the blackout
+    truth = _fly(est, 1.5, 0.03, vel, latency=0.0, every=1)
+    # the offset is gone at once, not pulled back slowly over seconds
+    assert np.abs(est.position[0] - truth[0]).max() < 0.005
+
+
+def test_gyro_bias_is_learned_and_attitude_follows_the_poses():
+    bias = np.array([0.01, -0.02, 0.015])  # rad/s
+    est = Estimator(1, DT)
+    _fly(est, 0.0, 20.0, np.zeros((1, 3)), gyro_bias=bias)
+    assert np.allclose(est.gyro_bias[0], bias, atol=2e-3)
+    tilt = np.hypot(est.rotation[0, 0, 2], est.rotation[0, 1, 2])
+    assert tilt < 2e-3
+
+
+def test_noisy_poses_are_smoothed_below_their_noise():
+    rng = np.random.default_rng(4)
+    est = Estimator(1, DT)
+    vel = np.array([[0.3, 0.0, 0.0]])
+    errs = []
+    t = 0.0
+    for _ in range(20):
+        truth = _fly(est, t, 0.25, vel, noise=0.002, rng=rng)
+        t += 0.25
+        errs.append(np.linalg.norm(est.position[0] - truth[0]))
+    rms = np.sqrt(np.mean(np.square(errs[4:])))
+    assert rms < 0.002, rms  # 3-D pose noise is 2 mm per axis, 3.5 mm in norm
