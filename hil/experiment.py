@@ -15,7 +15,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Protocol, Sequence
 
 import numpy as np
@@ -155,7 +155,12 @@ class _Run:
         self.trajectories: list[Trajectory] | None = None
         self.hold_positions: np.ndarray | None = None
         self.t0 = self.clock.now()
-        self.mpc = MpcScp(exp.planner, exp.mpc)
+        # Plan with the radii grown by the safety margin, so that tracking errors do not eat into
+        # the separations the experiment asks for (the report checks those, on the truth).
+        m = exp.safety_margin_m
+        self.plan_settings = replace(exp.planner, rcol=exp.planner.rcol + m,
+                                     obstacle_radius=exp.planner.obstacle_radius + m)
+        self.mpc = MpcScp(self.plan_settings, exp.mpc)
 
     # ------------------------------------------------------------------ ticking
     def _read(self) -> None:
@@ -216,7 +221,7 @@ class _Run:
             self.log.true.append(tp.copy())
             observed = tp
             if self.rec is not None:
-                self.rec.record_truth(t, tp, np.asarray(self.truth.quaternions(), dtype=float))
+                self.rec.record_truth(t, self.names, tp, np.asarray(self.truth.quaternions(), dtype=float))
         self.log.observe_positions(observed, self.active)
         if self.frame_hook is not None:
             self.frame_hook(t, False)
@@ -291,14 +296,23 @@ class _Run:
     def prepare(self) -> None:
         self._read()
         self._wait(lambda: bool(np.all(np.isfinite(self.mocap.p))), 5.0, "motion capture of every vehicle")
+        self._wait(lambda: all(s.healthy for s in self.fleet.status()), 5.0,
+                   "every vehicle's pre-flight checks")
         self.fleet.arm()
         self.fleet.takeoff(self.exp.altitude_m)
         floor = 0.0
         target_z = floor + self.exp.altitude_m
 
+        settled_since = [math.inf]
+
         def airborne() -> bool:
+            st = self.fleet.status()
             z = self.mocap.p[:, 2]
-            return bool(np.all(np.abs(z[self.active] - target_z) < 0.1))
+            ok = all(s.in_air and s.mode != "takeoff" for s, a in zip(st, self.active) if a) and \
+                bool(np.all(np.abs(z[self.active] - target_z) < 0.05))
+            now = self.clock.now()
+            settled_since[0] = min(settled_since[0], now) if ok else math.inf
+            return now - settled_since[0] >= 0.5
 
         self._wait(airborne, self.exp.takeoff_timeout_s, "take-off of every vehicle")
         self.hold_positions = self.mocap.p.copy()
@@ -310,7 +324,7 @@ class _Run:
         t = self.clock.now()
         state = self.mocap.state(t)
         result = scp_plan(state, self._targets_points(goals), self.exp.bars_xy,
-                          self.exp.planner, t0=t)
+                          self.plan_settings, t0=t)
         self._note_events(result.events)
         self.log.replan_count += 1
         self.trajectories = list(result.trajectories)

@@ -4,7 +4,9 @@ Every parameter is named with its unit (``_m``, ``_s``, ``_hz``, ``_rad``, ...).
 each a frozen dataclass of the module that uses it:
 
 - top level: ``name``, ``description``, ``mode`` (``"scp"``, ``"mpc_scp"`` or ``"psg_mpc"``),
-  ``seed``, ``altitude_m``, ``setpoint_rate_hz``, ``settle_s``, ``time_limit_s``;
+  ``seed``, ``altitude_m``, ``setpoint_rate_hz``, ``settle_s``, ``time_limit_s``, and
+  ``safety_margin_m``: the planner keeps ``rcol`` and ``obstacle_radius`` plus this margin, so
+  that the vehicles' tracking errors do not eat into the radii the report checks;
 - ``[room]`` bounds (:class:`testbed.world.RoomConfig`) and ``[[bars]]`` (the wooden bars,
   :class:`testbed.world.BarConfig`);
 - ``[vehicles]`` model, names, start positions (or a random start), goals, MAVSDK URLs;
@@ -144,16 +146,18 @@ class Experiment:
 
     name: str
     mode: Literal["scp", "mpc_scp", "psg_mpc"]
+    vehicles: VehiclesConfig
     description: str = ""
     seed: int = field(default=0, metadata=spec(ge=0, le=2**63 - 1))
     altitude_m: float = field(default=1.0, metadata=spec(gt=0.0, le=100.0, unit="m"))
     setpoint_rate_hz: float = field(default=50.0, metadata=spec(gt=1.0, le=500.0, unit="Hz"))
+    safety_margin_m: float = field(default=0.05, metadata=spec(
+        ge=0.0, le=1.0, unit="m", doc="added to rcol and obstacle_radius when planning"))
     settle_s: float = field(default=2.0, metadata=spec(ge=0.0, le=600.0, unit="s"))
     takeoff_timeout_s: float = field(default=15.0, metadata=spec(gt=0.0, le=600.0, unit="s"))
     time_limit_s: float = field(default=600.0, metadata=spec(gt=0.0, le=1e6, unit="s"))
     room: RoomConfig = RoomConfig()
     bars: tuple[BarConfig, ...] = ()
-    vehicles: VehiclesConfig = VehiclesConfig()
     vicon: ViconConfig = ViconConfig()
     radio: RadioConfig = RadioConfig()
     planner: ScpSettings = ScpSettings()
