@@ -23,10 +23,11 @@ The rules, over the vehicles the caller marks ``active`` (the others are ignored
   held apart, every watched vehicle (nothing is left to fly; a stale hold does not count, since
   its poses may come back).
 
-Geofence exits and hard separations must be seen on ``confirm_samples`` consecutive new
-motion-capture samples before the vehicle is landed or held, so that a one-frame glitch (a
-marker swap) is reported but does not land a vehicle. Actions are issued once: a vehicle the
-monitor has told to land is never listed again, and a held vehicle is not held twice.
+Geofence exits and hard separations must be seen on ``confirm_samples`` consecutive checks
+that each bring a new motion-capture sample of the vehicle before they are reported and acted
+on (with 2, one tick later when the motion capture is faster than the checks), so that a
+one-frame glitch (a marker swap) does not land a vehicle. Actions are issued once: a vehicle
+the monitor has told to land is never listed again, and a held vehicle is not held twice.
 
 Everything is vectorised over the vehicles (a k-d tree for the pairs), so a check of 200
 vehicles costs well under a millisecond. Times are on the fleet clock, s; positions in the
@@ -73,7 +74,8 @@ class MonitorConfig:
     stale_hold_s: float = field(default=0.5, metadata=spec(gt=0.0, le=600.0, unit="s"))
     stale_land_s: float = field(default=2.0, metadata=spec(gt=0.0, le=600.0, unit="s"))
     confirm_samples: int = field(default=2, metadata=spec(
-        ge=1, le=100, doc="consecutive new samples that confirm a geofence exit or hard separation"))
+        ge=1, le=100, doc="consecutive checks with a new sample that confirm a geofence exit or a hard "
+            "separation"))
 
     def __post_init__(self) -> None:
         if not self.hard_limit_m < self.rcol_m:
