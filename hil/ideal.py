@@ -29,7 +29,16 @@ from hil.interface import (
 )
 from hil.safety import EventLog, Geofence, GeofenceConfig, takeoff_refusal
 
-__all__ = ["IdealConfig", "IdealFleet", "LockstepClock", "Mode", "PointMassConfig", "PointMassModel"]
+__all__ = [
+    "IdealConfig",
+    "IdealFleet",
+    "IdealTruth",
+    "LockstepClock",
+    "Mode",
+    "PointMassConfig",
+    "PointMassModel",
+    "make_ideal_fleet",
+]
 
 
 class Mode:
@@ -376,3 +385,33 @@ class IdealFleet:
     def _deliver(self, t: float) -> None:
         while self._samples and self._samples[0][1] <= t + 1e-9:
             self._seen = self._samples.popleft()
+
+
+class IdealTruth:
+    """The true state of an ideal fleet's point masses (for tests and reports, not guidance)."""
+
+    def __init__(self, model: PointMassModel) -> None:
+        self._model = model
+
+    def positions(self) -> np.ndarray:
+        """True positions (N, 3), m, world ENU."""
+        return self._model.p.copy()
+
+    def velocities(self) -> np.ndarray:
+        """True velocities (N, 3), m/s."""
+        return self._model.v.copy()
+
+    def quaternions(self) -> np.ndarray:
+        """True attitudes (N, 4), xyzw (level, with the yaw)."""
+        return self._model.quaternions()
+
+
+def make_ideal_fleet(
+    names: tuple[str, ...] | list[str],
+    positions: np.ndarray,
+    config: IdealConfig = IdealConfig(),
+    yaws: np.ndarray | None = None,
+) -> tuple[IdealFleet, IdealTruth]:
+    """An ideal fleet and, apart from it, its truth (as ``hil.sim.make_sim_fleet`` does)."""
+    fleet = IdealFleet(names, positions, config, yaws)
+    return fleet, IdealTruth(fleet._model)

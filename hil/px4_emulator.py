@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import json
 import logging
 import math
 import os
@@ -253,7 +254,8 @@ class Px4EmulatorGroup:
                  system_ids: list[int] | None = None, config: EmulatorConfig = EmulatorConfig(),
                  dynamics: VehicleDynamics | None = None, host: str = "127.0.0.1",
                  listen: bool = False, vicon_config=None, seed: int = 0,
-                 start_yaws: np.ndarray | None = None) -> None:
+                 start_yaws: np.ndarray | None = None, names: list[str] | None = None,
+                 vicon_udp: tuple[str, int] | None = None) -> None:
         n = len(ground_ports)
         p0 = np.asarray(start_positions, dtype=float)
         if p0.shape != (n, 3):
@@ -281,6 +283,15 @@ class Px4EmulatorGroup:
 
             self._vicon = Vicon(vicon_config, n, np.random.default_rng(seed))
         self._vicon_latest: list | None = None
+        self.names = list(names) if names is not None else [f"vehicle{i}" for i in ids]
+        if len(self.names) != n:
+            raise ValueError(f"{n} vehicles but {len(self.names)} names")
+        self._vicon_udp = vicon_udp
+        self._vicon_sock = None
+        if vicon_udp is not None:
+            if self._vicon is None:
+                raise ValueError("vicon_udp needs vicon_config")
+            self._vicon_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 
     # --- life cycle ----------------------------------------------------------------------------
     def start(self) -> "Px4EmulatorGroup":
@@ -297,6 +308,8 @@ class Px4EmulatorGroup:
         for link in self.links:
             if link.alive:
                 link.close()
+        if self._vicon_sock is not None:
+            self._vicon_sock.close()
 
     def __enter__(self) -> "Px4EmulatorGroup":
         return self.start()
@@ -396,6 +409,17 @@ class Px4EmulatorGroup:
             if len(got):
                 self._vicon_frames.append(got)
                 self._merge_vicon(got)
+                if self._vicon_sock is not None:
+                    self._publish_vicon(got, t)
+
+    def _publish_vicon(self, got, t: float) -> None:
+        """One JSON datagram per arrival batch, in the format ``hil.mavsdk.UdpPoseSource`` reads."""
+        bodies = [{"name": self.names[int(i)], "p": got.positions[k].tolist(), "q": got.quaternions[k].tolist(),
+                   "latency_s": float(t - got.capture_times[k])} for k, i in enumerate(got.vehicle)]
+        try:
+            self._vicon_sock.sendto(json.dumps({"bodies": bodies}).encode(), self._vicon_udp)
+        except OSError as exc:
+            log.debug("VICON datagram not sent: %s", exc)
 
     def _merge_vicon(self, got) -> None:
         n = len(self.links)
@@ -733,6 +757,8 @@ def _param_name(raw) -> str:
 # --- console command ---------------------------------------------------------------------------
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``testbed px4-vehicle``."""
+    parser.add_argument("--experiment", help="take names, start poses and VICON settings from this "
+                        "experiment file (name or path), to rehearse it over MAVSDK")
     parser.add_argument("--count", type=int, default=1, help="number of vehicles (default 1)")
     parser.add_argument("--base-port", type=int, default=14540,
                         help="vehicle i sends to base_port + i (default 14540, MAVSDK's udpin port)")
@@ -741,26 +767,49 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default="127.0.0.1", help="ground host (default 127.0.0.1)")
     parser.add_argument("--spacing", type=float, default=1.0, help="start positions: a row along x, m")
     parser.add_argument("--duration", type=float, default=0.0, help="stop after this many s (0: run until Ctrl-C)")
+    parser.add_argument("--names", nargs="+", help="vehicle names (default vehicle<sysid>), as the experiment names them")
+    parser.add_argument("--vicon-port", type=int, default=0,
+                        help="publish a simulated VICON of the vehicles as JSON datagrams to this port "
+                             "(hil.mavsdk.UdpPoseSource); 0: off")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the simulated VICON")
     parser.add_argument("--no-estimate-check", action="store_true",
                         help="arm without an external-vision position estimate (not PX4's default)")
 
 
 def run_command(args: argparse.Namespace) -> int:
     """Run the vehicles of ``args`` until Ctrl-C or ``--duration``; exit status."""
-    ports = args.ports or [args.base_port + i for i in range(args.count)]
+    names, yaws, vicon = args.names, None, None
+    count = args.count
+    if args.experiment:
+        from hil.experiment_config import load_experiment
+
+        exp = load_experiment(args.experiment)
+        names, count, yaws, vicon = list(exp.names), len(exp.names), exp.start_yaws(), exp.vicon
+    ports = args.ports or [args.base_port + i for i in range(count)]
     n = len(ports)
     if n < 1:
         raise ValueError("need at least one vehicle")
     ids = args.system_ids or list(range(1, n + 1))
     if len(set(ids)) != len(ids):
         raise ValueError(f"system ids must be unique (MAVSDK merges repeated ids): {ids}")
-    start = np.column_stack([np.arange(n) * args.spacing, np.zeros(n), np.zeros(n)])
+    if args.experiment:
+        start = exp.start_positions()
+    else:
+        start = np.column_stack([np.arange(n) * args.spacing, np.zeros(n), np.zeros(n)])
     cfg = EmulatorConfig(require_estimate=not args.no_estimate_check)
-    group = Px4EmulatorGroup(ports, start, system_ids=ids, config=cfg, host=args.host)
+    if args.vicon_port and vicon is None:
+        from testbed.vicon import ViconConfig
+
+        vicon = ViconConfig()
+    group = Px4EmulatorGroup(ports, start, system_ids=ids, config=cfg, host=args.host, names=names,
+                             vicon_config=vicon, seed=args.seed, start_yaws=yaws,
+                             vicon_udp=(args.host, args.vicon_port) if args.vicon_port else None)
     with group:
-        for link, port in zip(group.links, ports):
-            log.warning("PX4 vehicle sysid %d -> %s:%d (MAVSDK: udpin://%s:%d)", link.system_id, args.host,
-                        port, args.host, port)
+        for name, link, port in zip(group.names, group.links, ports):
+            log.warning("PX4 vehicle %s sysid %d -> %s:%d (MAVSDK: udpin://%s:%d)", name, link.system_id,
+                        args.host, port, args.host, port)
+        if args.vicon_port:
+            log.warning("simulated VICON -> %s:%d (JSON datagrams)", args.host, args.vicon_port)
         t_end = time.monotonic() + args.duration if args.duration > 0 else math.inf
         try:
             while time.monotonic() < t_end:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hil.ideal import IdealConfig, IdealFleet, LockstepClock, PointMassConfig
+from hil.ideal import IdealConfig, IdealFleet, LockstepClock, PointMassConfig, make_ideal_fleet
 from hil.interface import Fleet, FleetError, SetpointBatch
 from hil.safety import GeofenceConfig
 
@@ -22,9 +22,12 @@ def _fly(fleet: IdealFleet, altitude: float = 1.0) -> None:
     fleet.clock.sleep(altitude / 1.0 + 1.0)
 
 
-def test_is_a_fleet():
-    fleet = IdealFleet(("a",), np.zeros((1, 3)))
+def test_is_a_fleet_with_truth_apart():
+    fleet, truth = make_ideal_fleet(("a",), np.zeros((1, 3)))
     assert isinstance(fleet, Fleet)
+    _fly(fleet)
+    np.testing.assert_allclose(truth.positions(), fleet.poses().positions, atol=1e-9)
+    np.testing.assert_allclose(truth.positions()[0, 2], 1.0, atol=0.01)
 
 
 def test_lockstep_clock_whole_steps():
