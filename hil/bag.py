@@ -119,6 +119,9 @@ _VICON_RE = re.compile(r"^/vicon/([^/]+)/([^/]+)$")
 _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 _MCAP_MAGIC = b"\x89MCAP0\r\n"
 _STAMP = struct.Struct("<iI")
+_D7, _D10, _D13 = struct.Struct("<7d"), struct.Struct("<10d"), struct.Struct("<13d")
+_MSG_REC = struct.Struct("<BQHIQQ")  # MCAP message record: opcode, length, channel, sequence, log, publish time
+_CHUNK_BYTES = 2**20  # as rosbags: a chunk is closed past 1 MiB (and at every flush)
 _NS = 1_000_000_000
 
 
@@ -215,6 +218,14 @@ def _project_version() -> str:
         except (OSError, subprocess.SubprocessError):
             commit = ""
     return f"fft-replica {ver}" + (f" ({commit})" if commit else "")
+
+
+def _rows(x: Any, n: int, k: int) -> list[list[float]]:
+    """``x`` as n rows of k Python floats (small arrays: Python beats numpy per element here)."""
+    try:
+        return np.asarray(x, dtype=float).reshape(n, k).tolist()
+    except ValueError as err:
+        raise BagError(f"expected {n} x {k} values, got shape {np.shape(x)}") from err
 
 
 def _json_default(obj: Any) -> Any:
@@ -480,7 +491,7 @@ class BagRecorder:
         self._prev_handlers: dict[int, Any] = {}
         self._closed = False
         self._last_ns = self._origin
-        self._last_capture_ns = np.full(len(self._names), -1, dtype=np.int64)
+        self._last_capture_ns = [-1] * len(self._names)
         self._count = 0
 
         defs = load_msg_definitions()
@@ -523,6 +534,12 @@ class BagRecorder:
                 self._storage.compressor = lambda data: zstd.compress(data, options=opts)
             self._conns: dict[str, Any] = {}
             self._open_connections(defs)
+            self._fast_io = self._fast_flush and all(
+                hasattr(self._storage, a) for a in ("chunk", "channel_stats", "message_start_time",
+                                                    "message_end_time")
+            ) and all(hasattr(self._writer, a) for a in ("counts", "min_timestamp", "max_timestamp")) \
+                and self._writer.compression_mode != CompressionMode.MESSAGE
+            self._label_cache: dict[tuple[str, ...], list[int]] = {}
             self._fast_tf = _StampedDoubles(
                 self._store, _T, self._tf_msg(0, "x", np.zeros(7)), 7)
             self._fast_sp = _StampedDoubles(
@@ -535,6 +552,12 @@ class BagRecorder:
                 n: _StampedDoubles(self._store, _T, self._tf_msg(0, n, np.zeros(7)), 7).middle
                 for n in self._names
             }
+            self._tf_out = {n: (self._conns[f"/vicon/{n}/{n}"], self._fast_tf.prefix, self._tf_middle[n])
+                            for n in self._names}
+            self._sp_out = {n: (self._conns[f"/{n}/setpoint"], self._fast_sp.prefix, self._fast_sp.middle)
+                            for n in self._names}
+            self._truth_out = {n: (self._conns[f"/truth/{n}/state"], f.prefix, f.middle)
+                               for n, f in self._fast_truth.items()}
             info = self._store.types[_RUN_INFO](
                 header=_stamp(self._store, self._ns(t0)),
                 experiment_name=experiment_name,
@@ -594,17 +617,16 @@ class BagRecorder:
         - ``record_mocap(MocapSamples(...))``: every row written as given.
         """
         if isinstance(data, MocapSamples):
-            names = list(data.names)
-            pos = np.asarray(data.positions, dtype=float).reshape(-1, 3)
-            quat = np.asarray(data.quaternions, dtype=float).reshape(-1, 4)
-            cap_ns = self._ns_array(data.capture_times, "capture_times")
-            arr_ns = self._ns_array(data.arrival_times, "arrival_times")
-            if not (len(names) == len(pos) == len(quat) == len(cap_ns) == len(arr_ns)):
+            labels = tuple(data.names)
+            m = len(labels)
+            pos = _rows(data.positions, m, 3)
+            quat = _rows(data.quaternions, m, 4)
+            caps = np.asarray(data.capture_times, dtype=float).reshape(-1).tolist()
+            arrs = np.asarray(data.arrival_times, dtype=float).reshape(-1).tolist()
+            if not (m == len(caps) == len(arrs)):
                 raise BagError(f"{self._path}: MocapSamples arrays differ in length")
-            unknown = sorted(set(names) - set(self._index))
-            if unknown:
-                raise BagError(f"{self._path}: mocap samples of unknown vehicles {unknown}; "
-                               f"the bag records {list(self._names)}")
+            idx = self._label_index(labels, "mocap samples")
+            take = range(m)
         else:
             if isinstance(data, PoseSnapshot):
                 snap, labels = data, self._names
@@ -612,60 +634,66 @@ class BagRecorder:
                 snap, labels = snapshot, tuple(data)
             else:
                 raise TypeError("record_mocap takes a PoseSnapshot, MocapSamples, or (names, snapshot, rows)")
-            unknown = sorted(set(labels) - set(self._index))
-            if unknown:
-                raise BagError(f"{self._path}: mocap of unknown vehicles {unknown}; "
-                               f"the bag records {list(self._names)}")
-            if len(labels) != len(np.asarray(snap.valid).reshape(-1)):
-                raise BagError(f"{self._path}: {len(labels)} names for a snapshot of "
-                               f"{len(np.asarray(snap.valid).reshape(-1))} rows")
-            idx = np.array([self._index[n] for n in labels], dtype=np.int64)
-            cap = self._ns_array(snap.capture_times, "capture_times", allow_nan=True)
-            valid = np.asarray(snap.valid, dtype=bool).reshape(-1) & (cap >= 0)
+            idx = self._label_index(labels, "mocap")
+            m = len(labels)
+            valid = np.asarray(snap.valid, dtype=bool).reshape(-1).tolist()
+            if len(valid) != m:
+                raise BagError(f"{self._path}: {m} names for a snapshot of {len(valid)} rows")
+            caps = np.asarray(snap.capture_times, dtype=float).reshape(-1).tolist()
+            arrs = np.asarray(snap.arrival_times, dtype=float).reshape(-1).tolist()
             if rows is None:
-                take = valid & (cap != self._last_capture_ns[idx])
+                last = self._last_capture_ns
+                origin = self._origin
+                take = [i for i in range(m) if valid[i] and math.isfinite(caps[i])
+                        and origin + round(caps[i] * 1e9) != last[idx[i]]]
             else:
-                take = np.zeros(len(labels), dtype=bool)
-                take[np.asarray(rows, dtype=np.int64)] = True
-                take &= valid
-            sel = np.flatnonzero(take)
-            if sel.size == 0:
+                take = [int(i) for i in np.asarray(rows, dtype=np.int64).reshape(-1).tolist()
+                        if valid[int(i)] and math.isfinite(caps[int(i)])]
+            if not take:
                 return 0
-            names = [labels[i] for i in sel]
-            pos = np.asarray(snap.positions, dtype=float)[sel]
-            quat = np.asarray(snap.quaternions, dtype=float)[sel]
-            cap_ns = cap[sel]
-            arr_ns = self._ns_array(np.asarray(snap.arrival_times, dtype=float)[sel], "arrival_times")
-        values = np.ascontiguousarray(np.hstack([pos, quat]), dtype="<f8").tobytes()
+            pos = _rows(snap.positions, m, 3)
+            quat = _rows(snap.quaternions, m, 4)
+        pack, pack7 = _STAMP.pack, _D7.pack
+        items = []
+        written = []
+        for i in take:
+            conn, head, middle = self._tf_out[labels[i]]
+            cns, ans = self._ns(caps[i], "capture time"), self._ns(arrs[i], "arrival time")
+            sec, nsec = divmod(cns, _NS)
+            p, q = pos[i], quat[i]
+            items.append((conn, ans, head + pack(sec, nsec) + middle + pack7(p[0], p[1], p[2], q[0], q[1], q[2], q[3])))
+            written.append((idx[i], cns))
         with self._writing():
-            prefix = self._fast_tf.prefix
-            for k, name in enumerate(names):
-                sec, nsec = divmod(int(cap_ns[k]), _NS)
-                raw = prefix + _STAMP.pack(sec, nsec) + self._tf_middle[name] + values[56 * k : 56 * k + 56]
-                self._write_conn(self._conns[f"/vicon/{name}/{name}"], int(arr_ns[k]), raw)
-                i = self._index[name]
-                self._last_capture_ns[i] = max(self._last_capture_ns[i], int(cap_ns[k]))
-        return len(names)
+            self._emit(items)
+            last = self._last_capture_ns
+            for j, cns in written:
+                if cns > last[j]:
+                    last[j] = cns
+        return len(items)
 
     def record_setpoints(self, time_s: float, names: Sequence[str], batch: SetpointBatch) -> None:
         """Record the setpoints sent at ``time_s`` (fleet clock, s); ``names`` label the batch's
         rows (the fleet's names); rows outside ``batch.mask`` were not sent and are skipped."""
-        rows_names = tuple(names)
-        unknown = sorted(set(rows_names) - set(self._index))
-        if unknown:
-            raise BagError(f"{self._path}: setpoints for unknown vehicles {unknown}")
-        n = len(rows_names)
-        p = np.asarray(batch.positions, dtype=float).reshape(n, 3)
-        v = np.asarray(batch.velocities, dtype=float).reshape(n, 3)
-        a = np.asarray(batch.accelerations, dtype=float).reshape(n, 3)
-        y = np.asarray(batch.yaws, dtype=float).reshape(n, 1)
-        mask = np.ones(n, dtype=bool) if batch.mask is None else np.asarray(batch.mask, dtype=bool).reshape(n)
-        values = np.ascontiguousarray(np.hstack([p, v, a, y]), dtype="<f8").tobytes()
+        labels = tuple(names)
+        self._label_index(labels, "setpoints")
+        n = len(labels)
+        p = _rows(batch.positions, n, 3)
+        v = _rows(batch.velocities, n, 3)
+        a = _rows(batch.accelerations, n, 3)
+        y = np.asarray(batch.yaws, dtype=float).reshape(n).tolist()
         ns = self._ns(time_s)
+        sec, nsec = divmod(ns, _NS)
+        stamp = _STAMP.pack(sec, nsec)
+        rows = range(n) if batch.mask is None else np.flatnonzero(np.asarray(batch.mask, dtype=bool).reshape(n)).tolist()
+        pack10 = _D10.pack
+        items = []
+        for i in rows:
+            conn, head, middle = self._sp_out[labels[i]]
+            pi, vi, ai = p[i], v[i], a[i]
+            items.append((conn, ns, head + stamp + middle + pack10(pi[0], pi[1], pi[2], vi[0], vi[1], vi[2],
+                                                                  ai[0], ai[1], ai[2], y[i])))
         with self._writing():
-            for i in np.flatnonzero(mask):
-                raw = self._fast_sp.pack(ns, values[80 * i : 80 * i + 80])
-                self._write_conn(self._conns[f"/{rows_names[i]}/setpoint"], ns, raw)
+            self._emit(items)
 
     def record_psg(
         self,
@@ -789,25 +817,26 @@ class BagRecorder:
         if not self._simulated:
             raise BagError(f"{self._path}: ground truth recorded in a bag of a non-simulated run")
         labels = tuple(names)
-        unknown = sorted(set(labels) - set(self._index))
-        if unknown:
-            raise BagError(f"{self._path}: truth of unknown vehicles {unknown}")
+        self._label_index(labels, "truth")
         n = len(labels)
 
-        def arr(x: Any, k: int) -> np.ndarray:
-            return np.full((n, k), np.nan) if x is None else np.asarray(x, dtype=float).reshape(n, k)
+        def rows(x: Any, k: int) -> list:
+            if x is None:
+                return [[math.nan] * k for _ in range(n)]
+            return _rows(x, n, k)
 
-        values = np.ascontiguousarray(
-            np.hstack([arr(positions, 3), arr(quaternions, 4), arr(velocities, 3),
-                       arr(angular_velocities, 3)]), dtype="<f8").tobytes()
+        p, q, v, w = rows(positions, 3), rows(quaternions, 4), rows(velocities, 3), rows(angular_velocities, 3)
         ns = self._ns(time_s)
-        contact_raws = self._contact_raws(contacts)
+        sec, nsec = divmod(ns, _NS)
+        stamp = _STAMP.pack(sec, nsec)
+        pack13 = _D13.pack
+        items = []
+        for i, name in enumerate(labels):
+            conn, head, middle = self._truth_out[name]
+            items.append((conn, ns, head + stamp + middle + pack13(*p[i], *q[i], *v[i], *w[i])))
+        items += [(self._conns[TOPIC_CONTACTS], cns, raw) for cns, raw in self._contact_raws(contacts)]
         with self._writing():
-            for i, name in enumerate(labels):
-                raw = self._fast_truth[name].pack(ns, values[104 * i : 104 * i + 104])
-                self._write_conn(self._conns[f"/truth/{name}/state"], ns, raw)
-            for cns, raw in contact_raws:
-                self._write(TOPIC_CONTACTS, cns, raw)
+            self._emit(items)
 
     def record_contacts(self, contacts: Iterable[Contact | dict]) -> None:
         """Record physics contacts (simulated runs only): :class:`Contact` objects or dicts with
@@ -940,18 +969,23 @@ class BagRecorder:
         if name not in self._index:
             raise BagError(f"{self._path}: unknown vehicle {name!r}; the bag records {list(self._names)}")
 
-    def _ns(self, t: float) -> int:
+    def _ns(self, t: float, what: str = "time") -> int:
         t = float(t)
         if not math.isfinite(t):
-            raise BagError(f"{self._path}: time must be finite, got {t}")
-        ns = self._origin + int(round(t * 1e9))
+            raise BagError(f"{self._path}: {what} must be finite, got {t}")
+        ns = self._origin + round(t * 1e9)
         if ns < 0:
-            raise BagError(f"{self._path}: time {t} s is before the bag's time origin")
+            raise BagError(f"{self._path}: {what} {t} s is before the bag's time origin")
         return ns
 
     def _ns_array(self, t: Any, what: str, allow_nan: bool = False) -> np.ndarray:
         arr = np.asarray(t, dtype=float).reshape(-1)
         finite = np.isfinite(arr)
+        if arr.size and finite.all():
+            ns = np.rint(arr * 1e9).astype(np.int64) + self._origin
+            if ns.min() < 0:
+                raise BagError(f"{self._path}: {what} before the bag's time origin")
+            return ns
         if not allow_nan and not finite.all():
             raise BagError(f"{self._path}: {what} must be finite, got {arr[~finite][:3]}")
         ns = np.full(arr.shape, -1, dtype=np.int64)
@@ -964,10 +998,64 @@ class BagRecorder:
         self._write_conn(self._conns[topic], ns, raw)
 
     def _write_conn(self, conn: Any, ns: int, raw: Any) -> None:
-        self._writer.write(conn, ns, raw)
-        self._count += 1
-        if ns > self._last_ns:
-            self._last_ns = ns
+        self._emit([(conn, ns, raw)])
+
+    def _emit(self, items: list[tuple[Any, int, Any]]) -> None:
+        """Append messages (connection, log time ns, CDR bytes) to the pending chunk.
+
+        The fast path writes the MCAP message records into rosbags' pending chunk itself, with
+        the same bookkeeping as ``Writer.write`` (it costs a quarter of it); without the
+        expected rosbags internals it falls back to ``Writer.write``."""
+        if not items:
+            return
+        if self._fast_io:
+            st = self._storage
+            w = self._writer
+            chunk = st.chunk
+            bio = chunk.bio
+            msgs = chunk.msgs
+            counts = w.counts
+            stats = st.channel_stats
+            pack = _MSG_REC.pack
+            lo = hi = items[0][1]
+            for conn, ns, raw in items:
+                cid = conn.id
+                msgs[cid].append((ns, bio.tell()))
+                bio.write(pack(0x05, 22 + len(raw), cid, 0, ns, ns))
+                bio.write(raw)
+                counts[cid] += 1
+                stats[cid] += 1
+                if ns < lo:
+                    lo = ns
+                elif ns > hi:
+                    hi = ns
+            chunk.message_start_time = min(chunk.message_start_time, lo)
+            chunk.message_end_time = max(chunk.message_end_time, hi)
+            st.message_start_time = min(st.message_start_time, lo)
+            st.message_end_time = max(st.message_end_time, hi)
+            w.min_timestamp = min(w.min_timestamp, lo)
+            w.max_timestamp = max(w.max_timestamp, hi)
+            if bio.tell() > _CHUNK_BYTES:
+                st.close_chunk()
+        else:
+            hi = items[0][1]
+            for conn, ns, raw in items:
+                self._writer.write(conn, ns, raw)
+                hi = max(hi, ns)
+        self._count += len(items)
+        if hi > self._last_ns:
+            self._last_ns = hi
+
+    def _label_index(self, labels: tuple[str, ...], what: str) -> list[int]:
+        """Row -> vehicle index for rows labelled ``labels`` (checked once per label tuple)."""
+        idx = self._label_cache.get(labels)
+        if idx is None:
+            unknown = sorted(set(labels) - set(self._index))
+            if unknown:
+                raise BagError(f"{self._path}: {what} of unknown vehicles {unknown}; "
+                               f"the bag records {list(self._names)}")
+            idx = self._label_cache[labels] = [self._index[n] for n in labels]
+        return idx
 
     def _flush_now(self) -> None:
         if self._closed:
