@@ -209,6 +209,11 @@ class LockstepClock:
         self._step = step
         self._k = 0
 
+    @property
+    def dt(self) -> float:
+        """The clock's step, s (recorded in bags so that a replay reproduces the same times)."""
+        return self._dt
+
     def now(self) -> float:
         return self._k * self._dt
 

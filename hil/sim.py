@@ -57,6 +57,11 @@ class SimClock:
         self._lab = lab
         self._step = step
 
+    @property
+    def dt(self) -> float:
+        """The physics step, s (recorded in bags so that a replay reproduces the same times)."""
+        return self._lab.dt
+
     def now(self) -> float:
         return self._lab.time
 
