@@ -366,8 +366,7 @@ class _Run:
             xi = float(hellinger_distance(pi, f))
             if self.rec is not None:
                 self.rec.record_psg(t, it, xi, current, targets)
-            boxes = [Target.box(*grid.box(int(b))) if b >= 0 else Target.point(self.mocap.p[i], 0.05)
-                     for i, b in enumerate(targets)]
+            boxes = self._bin_targets(grid, current, targets)
             self._replan(t, boxes)
             self._fly(duration + self.exp.settle_s, lambda tt: self._replan(tt, boxes),
                       self.exp.mpc.replan_period_s, f"PSG iteration {it}/{psg.iterations}")
@@ -384,6 +383,28 @@ class _Run:
             if self.log.hellinger[-1] <= psg.stop_below:
                 log.info("formation reached after %d iterations", it)
                 break
+
+    def _bin_targets(self, grid: BinGrid, current: np.ndarray, targets: np.ndarray) -> list[Target]:
+        """Where each agent flies this iteration: an agent that stays in its bin holds where it
+        is; one that changes bin goes to the inner half of the new bin (a minimum-energy end in
+        the whole box would stop on the bin's edge, next to the agents of the neighbour bin);
+        an inactive agent holds."""
+        out = []
+        hold_z = 0.0 + self.exp.altitude_m
+        for i, b in enumerate(targets):
+            if b < 0 or b == current[i] or not self.active[i]:
+                p = self.mocap.p[i].copy()
+                if b >= 0:
+                    p[2] = np.clip(p[2], grid.z_band[0], grid.z_band[1])
+                out.append(Target.point(p, 0.05))
+                continue
+            lo, hi = grid.box(int(b))
+            quarter = 0.25 * (hi - lo)
+            quarter[2] = 0.0
+            lo, hi = lo + quarter, hi - quarter
+            lo[2] = hi[2] = np.clip(hold_z, grid.z_band[0], grid.z_band[1])
+            out.append(Target.box(lo, hi))
+        return out
 
     def _damage(self, d, current: np.ndarray) -> None:
         hit = np.isin(current, d.bins) | np.isin(np.arange(len(self.names)), d.agents)
