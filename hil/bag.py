@@ -1164,13 +1164,32 @@ def _bag_file(path: Path) -> tuple[Path, Path | None]:
     if not files:
         others = sorted(p.name for p in path.iterdir())
         if any(n.endswith(".db3") for n in others):
-            raise BagError(f"{path}: a sqlite3 bag; only MCAP bags are read here "
-                           f"(convert it: `ros2 bag convert` or `rosbags-convert`)")
+            if not meta.exists():
+                raise BagError(f"{path}: a sqlite3 bag without metadata.yaml; "
+                               f"`ros2 bag reindex` it first")
+            return path, meta  # a sqlite3 bag: read through rosbags' directory reader
         raise BagError(f"{path}: no .mcap file in the bag directory (found: {others or 'nothing'})")
     if len(files) > 1:
         raise BagError(f"{path}: {len(files)} .mcap files (split bags are not supported): "
                        f"{[f.name for f in files]}")
     return files[0], (meta if meta.exists() else None)
+
+
+def _read_sqlite(path: Path) -> tuple[dict[int, _Conn], dict[str, str]]:
+    """A sqlite3 rosbag2 directory (ROS 2 Humble's default storage), via rosbags' reader.
+    Humble's sqlite3 bags carry no message definitions: types come from the Humble typestore."""
+    from rosbags.rosbag2 import Reader
+
+    with Reader(path) as reader:
+        conns = {
+            c.id: _Conn(c.id, c.topic, c.msgtype, c.msgdef.data,
+                        {1: "ros2msg", 2: "ros2idl"}.get(int(c.msgdef.format.value), ""))
+            for c in reader.connections
+        }
+        for conn, ts, raw in reader.messages():
+            conns[conn.id].stamps.append(ts)
+            conns[conn.id].raws.append(raw)
+    return conns, {}
 
 
 def _read_clean(file: Path) -> tuple[dict[int, _Conn], dict[str, str]]:
@@ -1325,7 +1344,7 @@ def read_bag(path: str | os.PathLike, *, recover: bool = False, skip_unknown: bo
         raise BagError(f"{file}: empty file (0 bytes), not a bag")
     complete = True
     try:
-        conns, custom = _read_clean(file)
+        conns, custom = _read_sqlite(file) if file.is_dir() else _read_clean(file)
     except BagError:
         raise
     except Exception as err:

@@ -135,14 +135,14 @@ def test_replay_clock_steps_like_the_lockstep_clock():
 T0_NS = 1_700_000_000_123_456_789  # a real lab's epoch stamps
 
 
-def _foreign_bag(path: Path, with_vicon: bool = True) -> dict:
+def _foreign_bag(path: Path, with_vicon: bool = True, storage: StoragePlugin = StoragePlugin.MCAP) -> dict:
     """A vicon_bridge-style bag written with rosbags directly: 100 Hz TransformStamped of a
     drone (on a 1 m circle) and of a wand with two segments, 5 ms latency, a 0.3 s dropout of
     the drone; also /tf and a vendor topic this project does not read."""
     store = get_typestore(Stores.ROS2_HUMBLE)
     ty = store.types
     truth = {}
-    with Writer(path, version=8, storage_plugin=StoragePlugin.MCAP) as w:
+    with Writer(path, version=8, storage_plugin=storage) as w:
         conns = {}
         if with_vicon:
             for topic in ("/vicon/drone/drone", "/vicon/wand/tip", "/vicon/wand/base"):
@@ -209,6 +209,17 @@ def test_a_foreign_vicon_bridge_bag_replays(tmp_path):
     assert "unknown" in bag.skipped["/vendor/blob"]
     with pytest.raises(BagError, match="no motion capture of \\['ghost'\\]"):
         ReplayFleet(bag, names=("ghost",))
+
+
+def test_a_sqlite3_bag_of_ros2_humble_replays_too(tmp_path):
+    """Humble's default storage is sqlite3 (no definitions inside): types come from Humble."""
+    truth = _foreign_bag(tmp_path / "humble", storage=StoragePlugin.SQLITE3)
+    assert list((tmp_path / "humble").glob("*.db3"))
+    fleet = ReplayFleet(tmp_path / "humble")
+    assert fleet.names == ("drone", "wand_tip", "wand_base")
+    fleet.clock.sleep_until(2.0)
+    k = int((2.0 - 0.005) / 0.01 + 1e-9)
+    np.testing.assert_allclose(fleet.poses().positions[0], truth["/vicon/drone/drone"][k - 30][1])
 
 
 def _args(bag: Path, out: Path, *extra: str) -> argparse.Namespace:
