@@ -54,16 +54,17 @@ def _vehicles(ground_ports, vicon_port, conn) -> None:
 
 
 def _latencies(calls: list[list[tuple[float, float]]], got: list[list[tuple[float, float]]]) -> np.ndarray:
-    """Per received datagram: arrival - the latest call that sent its value (s)."""
+    """Per value sent: its first arrival at the vehicle - the call that sent it (s). Later copies
+    (MAVSDK re-sends the last setpoint at 20 Hz when no new one comes) are not counted."""
     lat = []
     for c, g in zip(calls, got):
-        by_value: dict[float, list[float]] = {}
-        for t, v in c:
-            by_value.setdefault(round(v, 5), []).append(t)
+        first: dict[float, float] = {}
         for t, v in g:
-            ts = [x for x in by_value.get(round(v, 5), []) if x <= t]
-            if ts:
-                lat.append(t - ts[-1])
+            first.setdefault(round(v, 5), t)
+        for t, v in c:
+            t_arr = first.get(round(v, 5))
+            if t_arr is not None and t_arr >= t:
+                lat.append(t_arr - t)
     return np.array(lat)
 
 
@@ -138,8 +139,13 @@ def _throughput(name: str, send_one, link_ports, conn) -> list[tuple[int, float,
 
 
 def _best(rows) -> float:
-    ok = [achieved for rate, achieved, frac in rows if frac >= 0.999 and achieved >= 0.95 * rate]
-    return max(ok) if ok else 0.0
+    """The highest step below which every step was delivered in full at the asked rate."""
+    best = 0.0
+    for rate, achieved, frac in rows:
+        if frac < 0.999 or achieved < 0.95 * rate:
+            break
+        best = achieved
+    return best
 
 
 def main() -> int:
@@ -241,7 +247,8 @@ def main() -> int:
         best_mav, best_raw = _best(rows_mav), _best(rows_raw)
         print(f"  highest rate without loss per vehicle: MAVSDK {best_mav:.0f} Hz, raw pymavlink {best_raw:.0f} Hz "
               f"(ratio {best_mav / best_raw if best_raw else float('nan'):.2f}x); the Fleet sends at most "
-              f"its setpoint_rate_hz (<= 100 Hz)")
+              f"its setpoint_rate_hz (<= 100 Hz). Above ~1 kHz the Python vehicle is the bottleneck "
+              f"for both senders.")
         for m in mavs:
             m.destroy()
         raw_sock.close()
