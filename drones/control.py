@@ -25,10 +25,14 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 from drones.config import data_path, from_table, load_toml, spec
-from drones.model import GRAVITY, QuadrotorModel
+from drones.model import QuadrotorModel
 from drones.motors import mix
+from drones.rotations import cross
 
 __all__ = ["ControllerConfig", "Controller", "load_controller"]
+
+_VEE_A = np.array([2, 0, 1])  # e_R components: E[2,1]-E[1,2], E[0,2]-E[2,0], E[1,0]-E[0,1]
+_VEE_B = np.array([1, 2, 0])
 
 
 @dataclass(frozen=True)
@@ -92,6 +96,9 @@ class Controller:
         self.tan_tilt = float(np.tan(np.radians(c.max_tilt_deg)))
         self.f_min = c.min_thrust_fraction * model.weight_n
         self.f_max = 4.0 * model.max_rotor_thrust_n
+        self._kp_m = model.mass_kg * self.kp
+        self._kd_m = model.mass_kg * self.kd
+        self._weight = model.weight_n
         self.integral = np.zeros((self.n, 3))
         self.last_collective = np.zeros(self.n)
 
@@ -124,44 +131,58 @@ class Controller:
         ``position_weight`` (N, 3) in [0, 1] scales the position gain per axis (0 = the axis
         tracks velocity only, as in a descent without position).
         """
-        m = self.model.mass_kg
-        e_p = np.clip(sp_position - position, -self.config.max_position_error_m,
-                      self.config.max_position_error_m)
+        c = self.config
+        e_p = sp_position - position
+        lim = c.max_position_error_m
+        np.minimum(e_p, lim, out=e_p)
+        np.maximum(e_p, -lim, out=e_p)
         if position_weight is not None:
-            e_p = e_p * position_weight
-        e_v = np.clip(sp_velocity - velocity, -self.config.max_velocity_error_m_s,
-                      self.config.max_velocity_error_m_s)
-        if self.config.integral_gain > 0.0:
+            e_p *= position_weight
+        e_v = sp_velocity - velocity
+        lim = c.max_velocity_error_m_s
+        np.minimum(e_v, lim, out=e_v)
+        np.maximum(e_v, -lim, out=e_v)
+        if c.integral_gain > 0.0:
             # Conditional integration (anti-windup): only near the setpoint, so a large step does
             # not wind the integrator up into a slow overshoot.
-            near = integrate[:, None] & (np.abs(e_p) < self.config.integral_zone_m)
-            grow = np.where(near, e_p * dt, 0.0)
-            self.integral += grow * self.config.integral_gain
-            lim = self.config.integral_limit_m_s2
-            self.integral = np.clip(self.integral, -lim, lim)
-        acc = sp_acceleration + self.kp * e_p + self.kd * e_v + self.integral
-        force = m * acc
-        force[:, 2] += m * GRAVITY
-        # Collective bounds, then tilt limit on the horizontal part.
-        force[:, 2] = np.clip(force[:, 2], self.f_min, self.f_max)
-        horiz = np.linalg.norm(force[:, :2], axis=1)
-        limit = force[:, 2] * self.tan_tilt
-        scale = np.where(horiz > limit, limit / np.maximum(horiz, 1e-12), 1.0)
+            near = np.abs(e_p) < c.integral_zone_m
+            near &= integrate[:, None]
+            self.integral += (c.integral_gain * dt) * (e_p * near)
+            lim = c.integral_limit_m_s2
+            np.minimum(self.integral, lim, out=self.integral)
+            np.maximum(self.integral, -lim, out=self.integral)
+        m = self.model.mass_kg
+        force = self._kp_m * e_p
+        force += self._kd_m * e_v
+        force += m * (sp_acceleration + self.integral)
+        fz = force[:, 2]  # a view: clamping it clamps force
+        fz += self._weight
+        np.minimum(fz, self.f_max, out=fz)
+        np.maximum(fz, self.f_min, out=fz)
+        # Tilt limit on the horizontal part.
+        horiz = np.sqrt(force[:, 0] ** 2 + force[:, 1] ** 2)
+        scale = np.minimum(1.0, (fz * self.tan_tilt) / np.maximum(horiz, 1e-12))
         force[:, :2] *= scale[:, None]
-        b3 = rotation[:, :, 2]
-        collective = np.clip(np.einsum("ij,ij->i", force, b3), self.f_min, self.f_max)
-        # Desired attitude from the force direction and the yaw setpoint.
-        b3d = force / np.linalg.norm(force, axis=1, keepdims=True)
-        b1c = np.column_stack([np.cos(sp_yaw), np.sin(sp_yaw), np.zeros(self.n)])
-        b2d = np.cross(b3d, b1c)
-        b2d /= np.maximum(np.linalg.norm(b2d, axis=1, keepdims=True), 1e-9)
-        b1d = np.cross(b2d, b3d)
-        Rd = np.stack([b1d, b2d, b3d], axis=2)
+        collective = (force * rotation[:, :, 2]).sum(axis=1)
+        np.minimum(collective, self.f_max, out=collective)
+        np.maximum(collective, self.f_min, out=collective)
+        # Desired attitude from the force direction and the yaw setpoint:
+        # b3d along the force, b2d = b3d x (cos yaw, sin yaw, 0) normalised, b1d = b2d x b3d.
+        b3d = force / np.sqrt((force * force).sum(axis=1))[:, None]
+        cy, sy = np.cos(sp_yaw), np.sin(sp_yaw)
+        b2d = np.empty_like(b3d)
+        b2d[:, 0] = -b3d[:, 2] * sy
+        b2d[:, 1] = b3d[:, 2] * cy
+        b2d[:, 2] = b3d[:, 0] * sy - b3d[:, 1] * cy
+        b2d /= np.maximum(np.sqrt((b2d * b2d).sum(axis=1)), 1e-9)[:, None]
+        b1d = cross(b2d, b3d)
+        rd = np.stack([b1d, b2d, b3d], axis=2)
         # e_R = 1/2 vee(Rd^T R - R^T Rd)
-        E = np.einsum("nji,njk->nik", Rd, rotation)
-        E = E - np.transpose(E, (0, 2, 1))
-        e_R = 0.5 * np.column_stack([E[:, 2, 1], E[:, 0, 2], E[:, 1, 0]])
-        torque = -self.kR * e_R - self.kW * rates + np.cross(rates, rates * self.J)
+        E = np.transpose(rd, (0, 2, 1)) @ rotation
+        e_R = 0.5 * (E[:, _VEE_A, _VEE_B] - E[:, _VEE_B, _VEE_A])
+        torque = cross(rates, rates * self.J)
+        torque -= self.kR * e_R
+        torque -= self.kW * rates
         self.last_collective = collective
         return mix(self.model, collective, torque)
 

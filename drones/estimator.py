@@ -76,6 +76,7 @@ class Estimator:
         self._rbuf = np.broadcast_to(np.eye(3), (h, n, 3, 3)).copy()
         self._offset = np.zeros((n, 3))
         self._head = -1
+        self._steps = 0
         self._g = np.array([0.0, 0.0, -GRAVITY])
 
     # --- outputs ---
@@ -108,14 +109,20 @@ class Estimator:
         w = gyro - self.gyro_bias
         self.rates = w
         r = self._corr @ self._r_raw
-        a_world = np.einsum("nij,nj->ni", r, accel) + self._g
-        self.position += self.velocity * dt + 0.5 * a_world * dt * dt
-        self.velocity += a_world * dt
+        a_world = (r @ accel[:, :, None])[:, :, 0]
+        a_world[:, 2] -= GRAVITY
+        self.position += self.velocity * dt
+        self.position += (0.5 * dt * dt) * a_world
+        self.velocity += dt * a_world
         self._r_raw = self._r_raw @ exp_so3(w * dt)
-        self._head = (self._head + 1) % self._h
-        self._times[self._head] = now
-        self._pbuf[self._head] = self.position - self._offset
-        self._rbuf[self._head] = self._r_raw
+        self._steps += 1
+        if self._steps % 256 == 0:  # keep the product of many small rotations orthonormal
+            self._r_raw = quat_to_matrix(matrix_to_quat(self._r_raw))
+        head = (self._head + 1) % self._h
+        self._head = head
+        self._times[head] = now
+        np.subtract(self.position, self._offset, out=self._pbuf[head])
+        self._rbuf[head] = self._r_raw
 
     # --- correction ---
     def fuse(
@@ -134,6 +141,9 @@ class Estimator:
         order = np.argsort(capture_times, kind="stable")
         vehicles, capture_times = vehicles[order], np.asarray(capture_times, dtype=float)[order]
         positions, quaternions = np.asarray(positions)[order], np.asarray(quaternions)[order]
+        if len(vehicles) == 1 or np.bincount(vehicles).max() == 1:
+            self._fuse_unique(now, vehicles, capture_times, positions, quaternions)
+            return
         # Several poses of one vehicle in one call are fused in capture order, one round each.
         remaining = np.ones(len(vehicles), dtype=bool)
         while remaining.any():
@@ -146,10 +156,10 @@ class Estimator:
 
     def _fuse_unique(self, now, veh, tc, z_p, z_q) -> None:
         c = self.config
-        # History slot nearest to each capture time.
-        valid_t = np.isfinite(self._times)
-        k = np.argmin(np.abs(self._times[None, :] - tc[:, None]) + np.where(valid_t, 0.0, np.inf), axis=1)
-        found = np.abs(self._times[k] - tc) <= 0.5 * self.dt + 1e-9
+        # History slot nearest to each capture time (the history is on the uniform IMU grid).
+        back = np.rint((self._times[self._head] - tc) / self.dt).astype(int)
+        k = (self._head - np.clip(back, 0, self._h - 1)) % self._h
+        found = (back >= 0) & (back < self._h) & (np.abs(self._times[k] - tc) <= 0.5 * self.dt + 1e-9)
         fresh = tc > self.last_capture[veh]
         gap = tc - self.last_capture[veh]
         reset = (~self.initialised[veh]) | (gap > c.degraded_after_s)

@@ -67,6 +67,7 @@ def thrusts_to_speeds(model: QuadrotorModel, thrusts: np.ndarray) -> np.ndarray:
 class _MixerCache:
     def __init__(self, model: QuadrotorModel) -> None:
         inv = np.linalg.inv(model.allocation_matrix)  # (4 rotors, 4 wrench components)
+        self.inv = inv
         self.inv_rp = inv[:, :3]  # collective, Mx, My
         self.inv_yaw = inv[:, 3]
         self.fmin = model.min_rotor_thrust_n
@@ -90,9 +91,15 @@ def mix(model: QuadrotorModel, collective: np.ndarray, torques: np.ndarray) -> n
     Saturation priority: roll/pitch torque, then collective thrust, then yaw torque.
     """
     c = _cache(model)
-    base = np.column_stack([collective, torques[:, 0], torques[:, 1]]) @ c.inv_rp.T  # (N, 4)
+    n = len(collective)
+    wrench = np.empty((n, 4))
+    wrench[:, 0] = collective
+    wrench[:, 1:] = torques
+    f = wrench @ c.inv.T
+    if f.min() >= c.fmin and f.max() <= c.fmax:
+        return f  # the common case: every rotor inside its range
     yaw = torques[:, 2:3] * c.inv_yaw[None, :]  # (N, 4)
-    f = base + yaw
+    base = f - yaw
     # 1. Scale yaw down until every rotor is inside its range (if the base alone is).
     with np.errstate(divide="ignore", invalid="ignore"):
         s_hi = np.where((f > c.fmax) & (yaw > 0), (c.fmax - base) / yaw, 1.0)

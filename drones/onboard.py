@@ -65,6 +65,7 @@ MODE_NAMES = ("disarmed", "idle", "takeoff", "hold", "offboard", "land", "failsa
               "failsafe_land", "killed")
 
 _FLYING = np.array([False, False, True, True, True, True, True, True, False])
+_CAN_LOSE = np.array([False, False, True, True, True, False, False, False, False])
 _LANDING = np.array([False, False, False, False, False, True, False, True, False])
 
 
@@ -277,7 +278,7 @@ class Onboard:
         est = self.estimator
         degraded = est.degraded(now)
         # Motion capture lost while flying (not while landing): hold dead-reckoned position.
-        lose = degraded & np.isin(mode, (Mode.TAKEOFF, Mode.HOLD, Mode.OFFBOARD))
+        lose = degraded & _CAN_LOSE[mode]
         if lose.any():
             self.prev_mode[lose] = mode[lose]
             self._hold_here(lose)
@@ -286,18 +287,19 @@ class Onboard:
             for i in np.flatnonzero(lose):
                 self._event(i, "mocap_lost", "estimator degraded: holding dead-reckoned position")
         fs = mode == Mode.FAILSAFE_HOLD
-        back = fs & ~degraded
-        if back.any():
-            mode[back] = self.prev_mode[back]
-            self.degraded_since[back] = np.inf
-            for i in np.flatnonzero(back):
-                self._event(i, "mocap_recovered", f"resuming {MODE_NAMES[mode[i]]}")
-        descend = fs & degraded & (now - self.degraded_since >= c.failsafe_land_after_s)
-        if descend.any():
-            mode[descend] = Mode.FAILSAFE_LAND
-            self.still_time[descend] = 0.0
-            for i in np.flatnonzero(descend):
-                self._event(i, "failsafe_land", "motion capture lost too long: descending")
+        if fs.any():
+            back = fs & ~degraded
+            if back.any():
+                mode[back] = self.prev_mode[back]
+                self.degraded_since[back] = np.inf
+                for i in np.flatnonzero(back):
+                    self._event(i, "mocap_recovered", f"resuming {MODE_NAMES[mode[i]]}")
+            descend = fs & degraded & (now - self.degraded_since >= c.failsafe_land_after_s)
+            if descend.any():
+                mode[descend] = Mode.FAILSAFE_LAND
+                self.still_time[descend] = 0.0
+                for i in np.flatnonzero(descend):
+                    self._event(i, "failsafe_land", "motion capture lost too long: descending")
         # Take-off reference climbs; reached -> hold at the target.
         tk = mode == Mode.TAKEOFF
         if tk.any():
@@ -311,15 +313,18 @@ class Onboard:
             self.hold_point[done] = self.takeoff_target[done]
             mode[done] = Mode.HOLD
         # Setpoints: fresh ones take an unlatched hold to offboard; stale ones end offboard.
-        fresh = now - self.sp_time <= c.setpoint_timeout_s
-        go = (mode == Mode.HOLD) & ~self.hold_latched & fresh
-        mode[go] = Mode.OFFBOARD
-        stale = (mode == Mode.OFFBOARD) & ~fresh
-        if stale.any():
-            self._hold_here(stale)
-            mode[stale] = Mode.HOLD
-            for i in np.flatnonzero(stale):
-                self._event(i, "setpoints_lost", "no setpoint within the timeout: holding")
+        hold = mode == Mode.HOLD
+        off = mode == Mode.OFFBOARD
+        if hold.any() or off.any():
+            fresh = now - self.sp_time <= c.setpoint_timeout_s
+            go = hold & ~self.hold_latched & fresh
+            mode[go] = Mode.OFFBOARD
+            stale = off & ~fresh
+            if stale.any():
+                self._hold_here(stale)
+                mode[stale] = Mode.HOLD
+                for i in np.flatnonzero(stale):
+                    self._event(i, "setpoints_lost", "no setpoint within the timeout: holding")
         # Land detector.
         landing = _LANDING[mode]
         if landing.any():
@@ -334,33 +339,48 @@ class Onboard:
         mode = self.mode
         est = self.estimator
         flying = _FLYING[mode]
+        if flying.all():
+            return thrusts_to_speeds(self.model, self._thrusts(mode, flying, dt))
         cmd = np.zeros((self.n, 4))
         cmd[mode == Mode.IDLE] = self._idle
         if not flying.any():
             self.controller.reset_integral()
             return cmd
-        p_d = self.hold_point.copy()
-        v_d = np.zeros((self.n, 3))
-        a_d = np.zeros((self.n, 3))
-        yaw_d = self.hold_yaw.copy()
-        weight = np.ones((self.n, 3))
-        off = mode == Mode.OFFBOARD
-        p_d[off] = self.sp_position[off]
-        v_d[off] = self.sp_velocity[off]
-        a_d[off] = self.sp_acceleration[off]
-        yaw_d[off] = self.sp_yaw[off]
-        tk = mode == Mode.TAKEOFF
-        p_d[tk, :2] = self.takeoff_target[tk, :2]
-        p_d[tk, 2] = self.takeoff_ref_z[tk]
-        v_d[tk, 2] = self.takeoff_ref_v[tk]
-        landing = _LANDING[mode]
-        v_d[landing, 2] = -self.config.land_speed_m_s
-        weight[landing, 2] = 0.0
-        integrate = flying & ~landing & (mode != Mode.TAKEOFF)
-        self.controller.reset_integral(~flying)
+        cmd[flying] = thrusts_to_speeds(self.model, self._thrusts(mode, flying, dt))[flying]
+        return cmd
+
+    def _thrusts(self, mode: np.ndarray, flying: np.ndarray, dt: float) -> np.ndarray:
+        est = self.estimator
+        all_off = bool((mode == Mode.OFFBOARD).all())
+        if all_off:  # the steady state of a formation flight: every vehicle on its setpoints
+            p_d, v_d, a_d, yaw_d = self.sp_position, self.sp_velocity, self.sp_acceleration, self.sp_yaw
+            weight = None
+            integrate = flying
+        else:
+            p_d = self.hold_point.copy()
+            v_d = np.zeros((self.n, 3))
+            a_d = np.zeros((self.n, 3))
+            yaw_d = self.hold_yaw.copy()
+            weight = None
+            off = mode == Mode.OFFBOARD
+            if off.any():
+                p_d[off] = self.sp_position[off]
+                v_d[off] = self.sp_velocity[off]
+                a_d[off] = self.sp_acceleration[off]
+                yaw_d[off] = self.sp_yaw[off]
+            tk = mode == Mode.TAKEOFF
+            if tk.any():
+                p_d[tk, :2] = self.takeoff_target[tk, :2]
+                p_d[tk, 2] = self.takeoff_ref_z[tk]
+                v_d[tk, 2] = self.takeoff_ref_v[tk]
+            landing = _LANDING[mode]
+            if landing.any():
+                v_d[landing, 2] = -self.config.land_speed_m_s
+                weight = np.ones((self.n, 3))
+                weight[landing, 2] = 0.0
+            integrate = flying & ~landing & ~tk
+            self.controller.reset_integral(~flying)
         thrusts = self.controller.update(
             est.position, est.velocity, est.rotation, est.rates, p_d, v_d, a_d, yaw_d, dt,
             integrate, weight)
-        speeds = thrusts_to_speeds(self.model, thrusts)
-        cmd[flying] = speeds[flying]
-        return cmd
+        return thrusts

@@ -7,23 +7,38 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["quat_to_matrix", "matrix_to_quat", "exp_so3", "log_so3", "hat", "yaw_of", "quat_from_yaw"]
+__all__ = ["cross", "quat_to_matrix", "matrix_to_quat", "exp_so3", "log_so3", "hat", "yaw_of", "quat_from_yaw"]
 
 
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices (N, 3, 3) of unit quaternions ``q`` (N, 4) xyzw (normalised here)."""
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    r = np.empty((len(q), 3, 3))
-    r[:, 0, 0] = 1 - 2 * (y * y + z * z)
-    r[:, 0, 1] = 2 * (x * y - z * w)
-    r[:, 0, 2] = 2 * (x * z + y * w)
-    r[:, 1, 0] = 2 * (x * y + z * w)
-    r[:, 1, 1] = 1 - 2 * (x * x + z * z)
-    r[:, 1, 2] = 2 * (y * z - x * w)
-    r[:, 2, 0] = 2 * (x * z - y * w)
-    r[:, 2, 1] = 2 * (y * z + x * w)
-    r[:, 2, 2] = 1 - 2 * (x * x + y * y)
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross products of two (N, 3) stacks (a lean ``np.cross`` for the hot loop)."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
+def quat_to_matrix(q: np.ndarray, normalise: bool = True) -> np.ndarray:
+    """Rotation matrices (N, 3, 3) of quaternions ``q`` (N, 4) xyzw (normalised here unless
+    ``normalise`` is False, for quaternions known to be unit, e.g. from PyBullet)."""
+    if normalise:
+        q = q / np.sqrt((q * q).sum(axis=1))[:, None]
+    v = q[:, :3]
+    w = q[:, 3]
+    # R = (w^2 - |v|^2) I + 2 v v^T + 2 w [v]x
+    r = 2.0 * (v[:, :, None] * v[:, None, :])
+    d = w * w - (v * v).sum(axis=1)
+    r[:, 0, 0] += d
+    r[:, 1, 1] += d
+    r[:, 2, 2] += d
+    wv = 2.0 * w[:, None] * v
+    r[:, 0, 1] -= wv[:, 2]
+    r[:, 1, 0] += wv[:, 2]
+    r[:, 0, 2] += wv[:, 1]
+    r[:, 2, 0] -= wv[:, 1]
+    r[:, 1, 2] -= wv[:, 0]
+    r[:, 2, 1] += wv[:, 0]
     return r
 
 
@@ -72,14 +87,31 @@ def hat(v: np.ndarray) -> np.ndarray:
 
 def exp_so3(phi: np.ndarray) -> np.ndarray:
     """Rotation matrices (N, 3, 3) of rotation vectors ``phi`` (N, 3) rad (Rodrigues)."""
-    theta = np.linalg.norm(phi, axis=1)
-    small = theta < 1e-8
-    th = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0 - theta**2 / 6.0, np.sin(th) / th)
-    b = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(th)) / th**2)
-    k = hat(phi)
-    eye = np.broadcast_to(np.eye(3), k.shape)
-    return eye + a[:, None, None] * k + b[:, None, None] * (k @ k)
+    x, y, z = phi[:, 0], phi[:, 1], phi[:, 2]
+    t2 = x * x + y * y + z * z
+    if t2.max() < 0.01:
+        # |phi| < 0.1 rad (an IMU step): series to theta^4, truncation below 2e-10
+        a = 1.0 - t2 * (1.0 / 6.0 - t2 / 120.0)
+        b = 0.5 - t2 * (1.0 / 24.0 - t2 / 720.0)
+    else:
+        small = t2 < 1e-12
+        th = np.where(small, 1.0, np.sqrt(t2))
+        a = np.where(small, 1.0 - t2 / 6.0, np.sin(th) / th)
+        b = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(th)) / (th * th))
+    # R = I + a K + b K^2, with K^2 = phi phi^T - |phi|^2 I
+    r = b[:, None, None] * (phi[:, :, None] * phi[:, None, :])
+    d = 1.0 - b * t2
+    r[:, 0, 0] += d
+    r[:, 1, 1] += d
+    r[:, 2, 2] += d
+    ax, ay, az = a * x, a * y, a * z
+    r[:, 0, 1] -= az
+    r[:, 1, 0] += az
+    r[:, 0, 2] += ay
+    r[:, 2, 0] -= ay
+    r[:, 1, 2] -= ax
+    r[:, 2, 1] += ax
+    return r
 
 
 def log_so3(r: np.ndarray) -> np.ndarray:

@@ -131,12 +131,14 @@ class Truth:
         if len(sel) < 2:
             return
         p = positions[sel]
-        d = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=2)
-        np.fill_diagonal(d, np.inf)
-        k = int(np.argmin(d))
+        sq = np.einsum("ij,ij->i", p, p)
+        d2 = sq[:, None] + sq[None, :] - 2.0 * (p @ p.T)  # one matrix product for all pairs
+        np.fill_diagonal(d2, np.inf)
+        k = int(np.argmin(d2))
         i, j = divmod(k, len(sel))
-        if d[i, j] < self.min_separation_m:
-            self.min_separation_m = float(d[i, j])
+        dist = float(np.linalg.norm(p[i] - p[j]))  # exact for the closest pair
+        if dist < self.min_separation_m:
+            self.min_separation_m = dist
             self.min_separation_time = time
             self.min_separation_pair = (self.names[sel[i]], self.names[sel[j]])
 
