@@ -342,6 +342,34 @@ def test_written_as_the_run_goes(tmp_path):
     assert _check_prefix(bag, flown, np.inf) == sum(len(v) for v in flown.mocap.values())
 
 
+def test_memory_stays_flat_over_a_long_recording(tmp_path):
+    """24,000 motion-capture messages (1 min of 4 bodies at 100 Hz, 2.4 MB of records): the
+    memory the recorder holds after 15 s and at the end differ by less than 100 kB (the data
+    is on disk, not gathered for the end)."""
+    import tracemalloc
+
+    q = np.tile([0.0, 0.0, 0.0, 1.0], (4, 1))
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(4, 3))
+    rec = BagRecorder(tmp_path / "long", NAMES, handle_signals=False, project_version="test",
+                      flush_interval_s=0.2)
+    tracemalloc.start()
+    try:
+        marks = []
+        for k in range(6_000):
+            t = k * 0.01
+            rec.record_mocap(PoseSnapshot(p, q, np.full(4, t), np.full(4, t + 0.004), np.ones(4, bool)))
+            if k in (1_499, 5_999):
+                rec.flush()
+                marks.append(tracemalloc.get_traced_memory()[0])
+    finally:
+        tracemalloc.stop()
+        rec.close()
+    assert marks[1] - marks[0] < 100_000, marks
+    bag = read_bag(tmp_path / "long")
+    assert all(len(bag.mocap[n].arrival_times) == 6_000 for n in NAMES)
+
+
 def _open_recorders():
     from hil import bag as hb
 
