@@ -14,7 +14,8 @@ each a frozen dataclass of the module that uses it:
 - ``[planner]`` (:class:`guidance.scp.ScpSettings`) and ``[mpc]`` (:class:`guidance.mpc.MpcSettings`);
 - ``[psg]``: bins (:class:`guidance.bins.BinGrid`), formation, iterations, schedule of
   formation changes and damage (:class:`guidance.psg.Damage`), estimate settings;
-- ``[outputs]``: camera, time-lapse and video settings.
+- ``[outputs]``: camera, time-lapse and video settings;
+- ``[hardware]``: the MAVSDK backend's VICON bridge port and MAVSDK settings.
 
 Mistakes (unknown key, missing key, wrong type, value out of range, inconsistent sections) raise
 :class:`drones.config.ConfigError` naming the file, the dotted key and what is allowed.
@@ -34,6 +35,7 @@ from guidance.bins import BinGrid
 from guidance.mpc import MpcSettings
 from guidance.psg import Damage, PsgSettings
 from guidance.scp import ScpSettings
+from hil.mavsdk import MavsdkConfig
 from testbed.camera import CameraConfig
 from testbed.radio import RadioConfig
 from testbed.vicon import ViconConfig
@@ -141,6 +143,14 @@ class OutputsConfig:
 
 
 @dataclass(frozen=True)
+class HardwareConfig:
+    """The MAVSDK backend: where the lab's VICON bridge sends its poses, and MAVSDK's settings."""
+
+    vicon_udp_port: int = field(default=51001, metadata=spec(ge=1, le=65535))
+    mavsdk: MavsdkConfig = MavsdkConfig()
+
+
+@dataclass(frozen=True)
 class Experiment:
     """One experiment, as loaded from its file (``source`` and ``text`` say where from)."""
 
@@ -164,6 +174,7 @@ class Experiment:
     mpc: MpcSettings = MpcSettings()
     psg: PsgSection | None = None
     outputs: OutputsConfig = OutputsConfig()
+    hardware: HardwareConfig = HardwareConfig()
     source: str = field(default="<memory>", init=False, compare=False)
     text: str = field(default="", init=False, compare=False, repr=False)
 
