@@ -33,7 +33,7 @@ def make_ideal(exp: Experiment):
     cfg = IdealConfig(
         dt=0.01,
         mocap_rate_hz=exp.vicon.rate_hz,
-        geofence=GeofenceConfig(lo=exp.room.lower_m, hi=exp.room.upper_m),
+        geofence=GeofenceConfig(lo=exp.room.lo_m, hi=exp.room.hi_m),
     )
     fleet = IdealFleet(exp.names, exp.start_positions(), cfg, yaws=exp.start_yaws())
     return Backend(fleet=fleet, truth=IdealTruth(fleet), pictures=None, close=lambda: None)

@@ -64,7 +64,7 @@ def summarise(exp: Experiment, result: RunResult, backend: str) -> dict[str, Any
     true = _stack(lg.true, n)
     observed = true if len(true) else measured
     active = np.array(lg.active, dtype=bool).reshape(-1, n)
-    floor = exp.room.lower_m[2]
+    floor = 0.0
     flying = _airborne_mask(observed, floor, active) if len(observed) else np.zeros((0, n), bool)
     # After the first iteration only: the paper's Fig. 3 counts overlaps of the random start.
     err = np.linalg.norm(observed - sp, axis=-1) if len(sp) else np.zeros((0, n))
