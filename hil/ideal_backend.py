@@ -2,29 +2,22 @@
 
 from __future__ import annotations
 
-import numpy as np
-
 from hil.experiment_config import Experiment
-from hil.ideal import IdealConfig, IdealFleet
+from hil.ideal import IdealConfig, IdealTruth, make_ideal_fleet
 from hil.safety import GeofenceConfig
 
-__all__ = ["IdealTruth", "make_ideal"]
+__all__ = ["make_ideal"]
 
 
-class IdealTruth:
-    """The point masses' own state: the truth of an ideal run (for its report only)."""
+class _ReportTruth:
+    """The point masses' truth, as the run report reads it (they have no bodies to touch)."""
 
-    def __init__(self, fleet: IdealFleet) -> None:
-        self._model = fleet._model  # the backend's simulated state, read-only here
-
-    def positions(self) -> np.ndarray:
-        return self._model.p.copy()
-
-    def quaternions(self) -> np.ndarray:
-        return self._model.quaternions()
+    def __init__(self, truth: IdealTruth) -> None:
+        self.positions = truth.positions
+        self.quaternions = truth.quaternions
 
     def contacts(self) -> list[dict]:
-        return []  # point masses have no bodies to touch
+        return []
 
 
 def make_ideal(exp: Experiment):
@@ -35,5 +28,5 @@ def make_ideal(exp: Experiment):
         mocap_rate_hz=exp.vicon.rate_hz,
         geofence=GeofenceConfig(lo=exp.room.lo_m, hi=exp.room.hi_m),
     )
-    fleet = IdealFleet(exp.names, exp.start_positions(), cfg, yaws=exp.start_yaws())
-    return Backend(fleet=fleet, truth=IdealTruth(fleet), pictures=None, close=lambda: None)
+    fleet, truth = make_ideal_fleet(exp.names, exp.start_positions(), cfg, yaws=exp.start_yaws())
+    return Backend(fleet=fleet, truth=_ReportTruth(truth), pictures=None, close=lambda: None)
