@@ -35,6 +35,7 @@ without closing it (SIGKILL, power cut).
 from __future__ import annotations
 
 import atexit
+import functools
 import json
 import logging
 import math
@@ -162,6 +163,12 @@ def make_typestore(defs: dict[str, str] | None = None) -> Typestore:
             raise BagError(f"message definition {name} does not parse: {err}") from err
     store.register(types)
     return store
+
+
+@functools.lru_cache(maxsize=1)
+def _our_typestore() -> Typestore:
+    """This project's typestore, for the reader's layout checks only (never mutated)."""
+    return make_typestore()
 
 
 def _full_msgdef(store: Typestore, msgtype: str, own_text: str | None) -> tuple[str, str]:
@@ -1428,7 +1435,7 @@ def _decode(root: Path, conns: dict[int, _Conn], custom: dict[str, str], complet
             skip_unknown: bool) -> Bag:
     skipped: dict[str, str] = {}
     store = _bag_typestore(conns, skip_unknown, skipped)
-    ours = make_typestore()
+    ours = _our_typestore()
     topics = {c.topic: c.msgtype for c in conns.values()}
     counts = {c.topic: len(c.raws) for c in conns.values()}
     by_topic = {c.topic: c for c in conns.values()}
