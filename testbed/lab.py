@@ -4,6 +4,8 @@ simulated VICON, radio link, IMUs and room cameras.
 Plain API (the simulation backend ``hil.sim`` wraps it into the ``Fleet`` interface)::
 
     lab = Lab(LabConfig(world=WorldConfig(vehicles=(VehicleStart("cf1", (0, 0, 0)), ...))), seed=1)
+    # optional: starts=... (overrides world.vehicles), rng=Generator, client_id=an open PyBullet
+    # client (e.g. a GUI one); the Lab then leaves it connected on close
     lab.names                      # vehicle names, the order of every array below
     lab.time                       # simulated time, s (starts at 0)
     lab.step()                     # one physics step (1 / world.physics_hz s)

@@ -92,6 +92,8 @@ class Truth:
     """Ground truth of one world: current state, optional history, contacts and room exits.
 
     ``history_every``: record the state every this many physics steps (0 = no history).
+    ``min_separation_m`` (with its time and pair) is the smallest centre distance between two
+    vehicles in the air (centre more than 5 cm above resting height), over every physics step.
     """
 
     names: tuple[str, ...]
@@ -122,8 +124,8 @@ class Truth:
         if self.history_every and self._count % self.history_every == 0:
             self._hist.append((time, positions.copy(), quaternions.copy(), velocities.copy(),
                                angular_velocities.copy()))
-            if len(positions) > 1:
-                self._separation(time, positions, in_air)
+        if len(positions) > 1:
+            self._separation(time, positions, in_air)
         self._count += 1
 
     def _separation(self, time: float, positions: np.ndarray, in_air) -> None:

@@ -55,6 +55,7 @@ def test_hover_10s_within_2cm_with_vicon_noise_and_10ms_latency(vehicle):
     h = lab.truth.history()
     sel = h.times >= t0
     err = np.linalg.norm(h.positions[sel, 0] - target[0], axis=1)
+    print(f"hover {vehicle}: max error {err.max() * 1000:.1f} mm, RMS {np.sqrt(np.mean(err**2)) * 1000:.1f} mm")
     assert err.max() < 0.02, f"hover error max {err.max():.4f} m"
     assert lab.truth.collisions() == []
     lab.close()
@@ -81,6 +82,7 @@ def test_one_metre_step_settles_within_3s_with_overshoot_below_20_percent():
     dev = np.linalg.norm(h.positions[sel, 0] - goal, axis=1)
     outside = t[dev > 0.05]
     settle = outside.max() if len(outside) else 0.0
+    print(f"1 m step: overshoot {overshoot * 100:.1f} %, settling (5 cm) {settle:.2f} s")
     assert settle < 3.0, f"settling time {settle:.2f} s"
     assert x[t < 0.5].max() < 0.5  # it is a real step, not teleported
     lab.close()
@@ -117,7 +119,11 @@ def test_tracks_scp_plan_of_experiment_a_within_paper_bounds():
     assert speed.max() > 0.5  # the reference really moves at experiment speed
     assert err.max() < 0.200, f"max tracking error {err.max():.3f} m"
     rms = float(np.sqrt(np.mean(err**2)))
+    print(f"experiment A: max error {err.max() * 1000:.0f} mm, RMS {rms * 1000:.1f} mm, peak speed "
+          f"{speed.max():.2f} m/s, true min separation {lab.truth.min_separation_m:.3f} m")
     assert rms < 0.050, f"RMS tracking error {rms:.4f} m"
     assert lab.truth.collisions() == []
+    # the plan keeps 0.35 m between centres; the flown vehicles stay within the tracking error of it
+    assert lab.truth.min_separation_m > 0.35 - 2 * err.max()
     assert np.allclose(h.positions[-1, :, :2], -corners, atol=0.05)
     lab.close()

@@ -122,6 +122,8 @@ def test_vicon_blackout_half_second_holds_stays_in_room_and_recovers():
     assert {m[1] for m in modes if 5.35 < m[0] < 5.5} == {"failsafe_hold"}
     assert modes[-1][1] == "offboard"
     # the vehicle holds on dead reckoning: small drift, no crash, in the room; then recovers
+    print(f"blackout: largest deviation {err.max() * 1000:.0f} mm, after recovery "
+          f"{err[t > 7.0].max() * 1000:.1f} mm")
     assert err.max() < 0.10, err.max()
     assert err[t > 7.0].max() < 0.02
     assert lab.truth.collisions() == [] and lab.truth.room_exits == []
@@ -167,6 +169,7 @@ def test_two_vehicles_sent_to_the_same_point_collide_and_both_are_reported():
     k = int(np.argmin(np.abs(h.times - first.start_time)))
     gap = np.linalg.norm(h.positions[k, 0] - h.positions[k, 1])
     assert gap < 2 * lab.model.bounding_radius_m + 0.01
+    assert lab.truth.min_separation_m <= gap + 1e-9
     lab.close()
 
 
