@@ -190,3 +190,45 @@ def test_kill_falls_and_hits_the_floor_land_touches_down_softly():
     z = lab.truth.state().positions[:, 2]
     assert np.all(np.abs(z - lab.model.rest_height_m) < 0.01)
     lab.close()
+
+
+def test_long_blackout_descends_and_lands_softly_then_setpoint_loss_holds():
+    vicon = ViconConfig(blackouts=(ViconBlackout("a", 5.0, 20.0),), **QUIET_VICON)
+    lab = _lab([VehicleStart("a", (0, 0, 0)), VehicleStart("b", (1.0, 0, 0))], vicon=vicon)
+    _fly(lab)
+    start_xy = lab.truth.state().positions[0, :2].copy()
+    hold = lab.truth.state().positions.copy()
+    _stream(lab, 6.0, hold)
+    assert [s.mode for s in lab.status()] == ["failsafe_hold", "offboard"]
+    # "b" loses its setpoint stream (the ground stops sending): offboard-loss failsafe -> hold
+    lab.advance_to(11.0)
+    st = {s.name: s for s in lab.status()}
+    assert st["a"].mode == "disarmed" and not st["a"].in_air and st["a"].degraded
+    assert st["b"].mode == "hold" and st["b"].in_air
+    kinds = [(e[1], e[2]) for e in lab.events()]
+    assert ("a", "failsafe_land") in kinds and ("a", "landed") in kinds
+    assert ("b", "setpoints_lost") in kinds
+    touch = [c for c in lab.truth.contacts if c.body_a == "a" and c.start_time > 5.0]
+    assert touch and not touch[0].collision and touch[0].impact_speed_m_s < 0.6
+    final = lab.truth.state().positions
+    assert np.linalg.norm(final[0, :2] - start_xy) < 0.2  # dead reckoning kept it near its spot
+    assert abs(final[1, 2] - hold[1, 2]) < 0.02
+    assert lab.truth.collisions() == [] and lab.truth.room_exits == []
+    lab.close()
+
+
+def test_cameras_render_at_their_rate_with_vehicles_in_the_mask():
+    from testbed.camera import CameraConfig
+
+    w = WorldConfig(vehicles=(VehicleStart("a", (0, 0, 0)), VehicleStart("b", (0.6, 0, 0))))
+    cam = CameraConfig(position=(-2.5, -2.5, 2.0), target=(0.3, 0.0, 0.3), width=160, height=120,
+                       rate_hz=2.0)
+    lab = Lab(LabConfig(world=w, vicon=ViconConfig(**QUIET_VICON), cameras=(cam,)), seed=0)
+    lab.advance_to(1.2)
+    frames = lab.frames()
+    assert [round(f.time, 3) for f in frames] == [0.004, 0.5, 1.0]
+    ids = lab.body_ids
+    assert frames[-1].mask(ids["a"]).sum() > 10 and frames[-1].mask(ids["b"]).sum() > 10
+    now = lab.capture()
+    assert now.time == pytest.approx(lab.time) and now.rgb.shape == (120, 160, 3)
+    lab.close()
