@@ -57,6 +57,7 @@ from hil.ideal import Mode, PointMassConfig, PointMassModel  # noqa: E402
 
 __all__ = [
     "EmulatorConfig",
+    "LabDynamics",
     "MocapReceipt",
     "Px4EmulatorGroup",
     "Px4Link",
@@ -203,6 +204,7 @@ class Px4Link:
         self.requested_main, self.requested_sub = MAIN_POSCTL, 0
         self.offboard = False  # PX4 nav state is OFFBOARD
         self.last_setpoint: SetpointReceipt | None = None
+        self.applied: SetpointReceipt | None = None  # the setpoint last given to the dynamics
         self.setpoints: collections.deque[SetpointReceipt] = collections.deque(maxlen=200_000)
         self.mocap: collections.deque[MocapReceipt] = collections.deque(maxlen=200_000)
         self.last_estimate = -math.inf
@@ -392,7 +394,9 @@ class Px4EmulatorGroup:
                     and not link.offboard and now - link.armed_since > cfg.disarm_preflight_s):
                 self.dyn.disarm(_one(n, i))
                 link.statustext("Disarmed: no take-off after arming")
-            if link.offboard and link.last_setpoint is not None:
+            if link.offboard and link.last_setpoint is not None and (
+                    link.last_setpoint is not link.applied or link.last_setpoint.type_mask & 0b111):
+                # New setpoints only; velocity-only ones track the present position every step.
                 self._apply_setpoint(link)
         was_air = self.dyn.in_air.copy()
         self.dyn.step(self._dt)
@@ -436,6 +440,7 @@ class Px4EmulatorGroup:
 
     def _apply_setpoint(self, link: Px4Link) -> None:
         sp = link.last_setpoint
+        link.applied = sp
         n = len(self.links)
         i = link.index
         m = sp.type_mask
@@ -619,6 +624,9 @@ class Px4EmulatorGroup:
             elif d.armed[i]:
                 d.takeoff(one, 0.0)  # lift-off under offboard control
                 d.hold(one)
+                if not d.in_air[i]:
+                    link.statustext("Switching to Offboard denied: take off first")
+                    return mavlink.MAV_RESULT_DENIED
             link.offboard = True
             link.requested_main, link.requested_sub = MAIN_OFFBOARD, 0
             self._apply_setpoint(link)
@@ -723,6 +731,88 @@ class Px4EmulatorGroup:
             link.send(link.mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_MC, landed))
 
 
+class LabDynamics:
+    """A ``testbed.lab.Lab`` as the emulator's :class:`VehicleDynamics`: PyBullet vehicles with
+    their onboard software (estimator, modes, controller), one lab for all vehicles of a group.
+
+    Commands go to the lab's autopilots; setpoints cross the lab's radio. The lab's vehicles fly
+    on the lab's own simulated VICON (forwarded inside the lab); the motion capture MAVSDK sends
+    to the emulator only feeds the emulator's PX4 checks (arming, offboard, estimate loss).
+    ``p``, ``v`` and the attitude are the lab's truth, which is what a VICON of it would see.
+    """
+
+    _MODES = {"disarmed": Mode.IDLE, "idle": Mode.IDLE, "takeoff": Mode.TAKEOFF, "hold": Mode.HOLD,
+              "offboard": Mode.OFFBOARD, "land": Mode.LAND, "failsafe_hold": Mode.HOLD,
+              "failsafe_land": Mode.LAND, "killed": Mode.KILLED}
+
+    def __init__(self, lab) -> None:
+        self.lab = lab
+        self._names = list(lab.names)
+        self._t = lab.time
+        lab.keep_vicon_samples = False
+        if lab.time == 0.0:
+            lab.step()  # a first physics step, so that the truth exists
+            self._t = lab.time
+        self._refresh()
+
+    def _refresh(self) -> None:
+        st = self.lab.truth.state()
+        self.p = st.positions.copy()
+        self.v = st.velocities.copy()
+        self._q = st.quaternions.copy()
+        self.yaw = frames.yaw_of_quat(self._q)
+        status = self.lab.status()
+        self.armed = np.array([s.armed for s in status])
+        self.in_air = np.array([s.in_air for s in status])
+        self.mode = np.array([self._MODES.get(s.mode, Mode.IDLE) for s in status], dtype=int)
+
+    def _sel(self, mask: np.ndarray) -> list[str]:
+        return [self._names[i] for i in np.flatnonzero(mask)]
+
+    def _do(self, refusals: dict | None) -> None:
+        for name, why in (refusals or {}).items():
+            log.info("lab vehicle %s refused: %s", name, why)
+        self._refresh()
+
+    def arm(self, mask: np.ndarray) -> None:
+        self._do(self.lab.arm(self._sel(mask)))
+
+    def disarm(self, mask: np.ndarray) -> None:
+        ground = mask & ~self.in_air
+        if ground.any():
+            self._do(self.lab.land(self._sel(ground)))  # on the ground, landing disarms
+
+    def takeoff(self, mask: np.ndarray, altitude: float) -> None:
+        if altitude > 0:
+            self._do(self.lab.takeoff(altitude, self._sel(mask)))
+
+    def hold(self, mask: np.ndarray) -> None:
+        self._do(self.lab.hold(self._sel(mask & self.in_air)))
+
+    def land(self, mask: np.ndarray) -> None:
+        self._do(self.lab.land(self._sel(mask & self.in_air)))
+
+    def kill(self, mask: np.ndarray) -> None:
+        self.lab.kill(self._sel(mask))
+        self._refresh()
+
+    def set_offboard(self, mask: np.ndarray, p: np.ndarray, v: np.ndarray, a: np.ndarray, yaw: np.ndarray) -> None:
+        m = mask & self.in_air
+        if not m.any():
+            return
+        names = self._sel(m)
+        self.lab.offboard(names)  # release a hold: the setpoints take the vehicle to offboard
+        self.lab.send_setpoints(p[m], v[m], a[m], yaw[m], names=names)
+
+    def step(self, dt: float) -> None:
+        self._t += dt
+        self.lab.advance_to(self._t)
+        self._refresh()
+
+    def quaternions(self) -> np.ndarray:
+        return self._q.copy()
+
+
 class _GroupVicon:
     """The group's simulated VICON as a ``hil.mavsdk.PoseSource`` (monotonic times)."""
 
@@ -772,6 +862,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="publish a simulated VICON of the vehicles as JSON datagrams to this port "
                              "(hil.mavsdk.UdpPoseSource); 0: off")
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulated VICON")
+    parser.add_argument("--lab", action="store_true",
+                        help="fly PyBullet vehicles of the testbed lab (one lab for all) instead of point masses")
     parser.add_argument("--no-estimate-check", action="store_true",
                         help="arm without an external-vision position estimate (not PX4's default)")
 
@@ -801,8 +893,20 @@ def run_command(args: argparse.Namespace) -> int:
         from testbed.vicon import ViconConfig
 
         vicon = ViconConfig()
+    dynamics = None
+    if args.lab:
+        from testbed.lab import Lab, LabConfig
+        from testbed.world import VehicleStart, WorldConfig
+
+        vnames = names or [f"vehicle{i}" for i in ids]
+        vyaws = np.zeros(n) if yaws is None else np.asarray(yaws, float)
+        starts = tuple(VehicleStart(nm, tuple(float(x) for x in p), float(y)) for nm, p, y in zip(vnames, start, vyaws))
+        lab_cfg = LabConfig(world=WorldConfig(vehicles=starts)) if vicon is None else \
+            LabConfig(world=WorldConfig(vehicles=starts), vicon=vicon)
+        dynamics = LabDynamics(Lab(lab_cfg, seed=args.seed))
+        start = dynamics.p.copy()
     group = Px4EmulatorGroup(ports, start, system_ids=ids, config=cfg, host=args.host, names=names,
-                             vicon_config=vicon, seed=args.seed, start_yaws=yaws,
+                             dynamics=dynamics, vicon_config=vicon, seed=args.seed, start_yaws=yaws,
                              vicon_udp=(args.host, args.vicon_port) if args.vicon_port else None)
     with group:
         for name, link, port in zip(group.names, group.links, ports):
