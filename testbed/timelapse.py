@@ -51,7 +51,7 @@ from testbed.camera import Camera, Frame
 
 __all__ = [
     "PALETTE", "Timelapse", "clean_background", "compose_timelapse", "mask_centroids",
-    "project_tracks", "write_png", "VideoWriter", "write_video", "ExposureBuffer", "RunPictures",
+    "project_tracks", "write_png", "distinct_places", "VideoWriter", "write_video", "ExposureBuffer", "RunPictures",
 ]
 
 log = logging.getLogger(__name__)
@@ -369,6 +369,21 @@ class ExposureBuffer:
         return [frames[i] for i in idx]
 
 
+def distinct_places(exposures: Sequence[Frame], body_ids: Iterable[int],
+                    min_pixels: float = 4.0) -> list[int]:
+    """For each body, at how many distinct places (mask centroids at least ``min_pixels`` apart)
+    its segmentation mask shows it across ``exposures``."""
+    cents = np.stack([mask_centroids(f, body_ids) for f in exposures])  # (E, N, 2)
+    counts = []
+    for j in range(cents.shape[1]):
+        seen: list[np.ndarray] = []
+        for c in cents[:, j]:
+            if np.all(np.isfinite(c)) and all(np.linalg.norm(c - s) >= min_pixels for s in seen):
+                seen.append(c)
+        counts.append(len(seen))
+    return counts
+
+
 class RunPictures:
     """A run's time-lapse images and video from one room camera.
 
@@ -398,6 +413,7 @@ class RunPictures:
         self._video: VideoWriter | None = None
         self._video_dir: Path | None = None
         self._images: list[np.ndarray] = []
+        self._places: list[list[int]] = []
         self._segment_start: Frame | None = None
         self._new_segment()
         self.frames_rendered = 0
@@ -444,6 +460,7 @@ class RunPictures:
         self._images.append(compose_timelapse(picked, self.body_ids,
                                               trails=np.stack(self._tracks),
                                               colors=self.colors))
+        self._places.append(distinct_places(picked, self.body_ids))
 
     def finish(self, out: str | Path) -> dict:
         """Write ``timelapse_<k>.png`` and ``video.mp4`` into ``out``; the names written."""
@@ -460,6 +477,7 @@ class RunPictures:
             for k, image in enumerate(self._images, start=1):
                 names.append(write_png(out / f"timelapse_{k}.png", image).name)
             result["timelapse"] = names
+            result["timelapse_places"] = self._places
         if self._video is not None:
             self._video.close()
             target = out / "video.mp4"

@@ -1,0 +1,138 @@
+"""The paper's experiments end to end, headless: run loop, backends, report, figures, pictures, bag.
+
+A, B and C fly the PyBullet lab (simulation backend) with VICON noise, latency and dropouts and
+a lossy radio; every number asserted is measured on the simulator's truth or its physics contacts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from hil.experiment_config import load_experiment
+from hil.runner import execute
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    cache: dict[str, tuple[dict, Path]] = {}
+
+    def run(name: str, backend: str = "sim", **changes) -> tuple[dict, Path]:
+        key = f"{name}-{backend}-{sorted(changes.items())}"
+        if key not in cache:
+            exp = load_experiment(name)
+            if changes:
+                exp = _replace(exp, changes)
+            out = tmp_path_factory.mktemp(name)
+            cache[key] = (execute(exp, backend, out), out)
+        return cache[key]
+
+    return run
+
+
+def _replace(exp, changes: dict):
+    text, source = exp.text, exp.source
+    for dotted, value in changes.items():
+        section, _, key = dotted.rpartition(".")
+        if section:
+            exp = dataclasses.replace(exp, **{section: dataclasses.replace(getattr(exp, section), **{key: value})})
+        else:
+            exp = dataclasses.replace(exp, **{key: value})
+    object.__setattr__(exp, "source", source)
+    object.__setattr__(exp, "text", text)
+    return exp
+
+
+def _assert_safe_flight(r: dict) -> None:
+    assert r["ended_by"] == "completed", r["reason"]
+    assert r["measured_from"] == "truth"
+    assert r["contacts"] == [], r["contacts"]
+    assert r["min_separation_m"] >= 0.35
+    assert r["max_tracking_error_m"] < 0.200
+    assert r["rms_tracking_error_m"] < 0.050
+
+
+def test_a_scp_four_bars_on_the_simulated_lab(runs):
+    r, out = runs("a_scp_four_bars")
+    _assert_safe_flight(r)
+    assert r["min_bar_clearance_m"] >= 0.500
+    assert max(r["goal_errors_m"]) < 0.10
+    assert r["infeasible_events"] == []
+
+
+def test_b_mpc_scp_one_bar_on_the_simulated_lab(runs):
+    r, out = runs("b_mpc_scp_one_bar")
+    _assert_safe_flight(r)
+    assert r["min_bar_clearance_m"] >= 0.500
+    assert max(r["goal_errors_m"]) < 0.10
+    assert r["replans"] >= 10
+    assert (out / "replans.png").read_bytes().startswith(PNG_MAGIC)
+
+
+def test_c_psg_mpc_reaches_one_vehicle_per_quadrant(runs):
+    r, out = runs("c_psg_mpc_quadrants")
+    _assert_safe_flight(r)
+    assert r["bin_counts"][-1] == [1, 1, 1, 1]
+    assert r["hellinger"][-1] == pytest.approx(0.0, abs=1e-9)
+    assert len(r["hellinger"]) == len(r["transitions"]) == len(r["near_misses"])
+    # Outputs: report, figures, one time-lapse per PSG iteration, video, bag.
+    report = json.loads((out / "report.json").read_text())
+    assert report["experiment"] == "c_psg_mpc_quadrants" and report["backend"] == "sim"
+    for name in ("trajectories.png", "convergence.png", "bin_counts.png", "near_misses.png"):
+        img = cv2.imread(str(out / name))
+        assert img is not None and img.std() > 10, name
+    assert len(r["timelapse"]) == len(r["hellinger"])
+    for k, places in enumerate(r["timelapse_places"]):
+        img = cv2.imread(str(out / r["timelapse"][k]))
+        assert img is not None and img.shape[:2] == (480, 640)
+    # Over the whole run every vehicle's mask shows it at several distinct places.
+    assert all(max(col) >= 2 for col in zip(*r["timelapse_places"]))
+    assert (out / "video.mp4").stat().st_size > 10_000
+    assert (out / "bag" / "metadata.yaml").exists()
+
+
+def test_same_seed_same_run_on_the_lockstep_lab(runs):
+    r1, _ = runs("c_psg_mpc_quadrants")
+    exp = load_experiment("c_psg_mpc_quadrants")
+    exp = _replace(exp, {"outputs.timelapse": False, "outputs.video": False, "outputs.bag": False})
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        r2 = execute(exp, "sim", Path(d))
+    assert r2["final_positions_m"] == r1["final_positions_m"]
+    assert r2["hellinger"] == r1["hellinger"]
+
+
+def test_d_swarm_on_the_ideal_backend_reduced(runs):
+    """D at the paper's density (200 agents, 5 x 5 bins of 2.5 m, the I, Rcol 250 mm); the full
+    35 iterations are in bench/experiments.py, CI flies the first iterations."""
+    r, _ = runs("d_swarm_200_i", "ideal", **{"psg.iterations": 3})
+    assert r["ended_by"] == "completed", r["reason"]
+    assert len(r["vehicles"]) == 200
+    assert r["hellinger"][-1] < r["hellinger"][0] or r["hellinger"][0] < 0.3
+    # No pair closer than Rcol after the first iteration (the paper's Fig. 3, blue curve).
+    assert all(nm[0] == 0 for nm in r["near_misses"][1:]), r["near_misses"]
+
+
+def test_testbed_run_without_arguments(tmp_path):
+    """`testbed run` as the README says: experiment C, headless, simulation backend."""
+    env = dict(os.environ)
+    exe = Path(sys.executable).with_name("testbed")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "hil.cli"]
+    proc = subprocess.run(cmd + ["run"], capture_output=True,
+                          text=True, timeout=900, env=env, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["experiment"] == "c_psg_mpc_quadrants" and summary["backend"] == "sim"
+    assert summary["contacts"] == 0
+    assert (tmp_path / "runs" / "c_psg_mpc_quadrants-sim-seed3" / "report.json").exists()
