@@ -464,6 +464,9 @@ def run_experiment(exp: Experiment, fleet: Fleet, truth: TruthProbe | None = Non
     except FleetError as exc:
         ended_by, reason = "safety", str(exc)
         log.error("fleet refused: %s", exc)
+    except Exception as exc:  # a bug or a backend failure: land, and keep what was logged
+        ended_by, reason = "error", f"{type(exc).__name__}: {exc}"
+        log.exception("run failed; landing")
     finally:
         try:
             run.finish()
