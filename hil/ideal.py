@@ -44,13 +44,13 @@ __all__ = [
 class Mode:
     """Flight modes of :class:`PointMassModel` (small ints in a numpy array)."""
 
-    IDLE = 0  # on the ground
+    IDLE = 0  # on the ground ("disarmed", or "idle" when armed)
     TAKEOFF = 1
     HOLD = 2
     OFFBOARD = 3
     LAND = 4
     KILLED = 5
-    NAMES = ("manual", "takeoff", "hold", "offboard", "land", "killed")
+    NAMES = ("idle", "takeoff", "hold", "offboard", "land", "killed")
 
 
 @dataclass(frozen=True)
@@ -300,7 +300,8 @@ class IdealFleet:
         age = self.poses().age(self._clock.now())
         return tuple(
             VehicleStatus(name, LinkState.CONNECTED, bool(m.armed[i]), bool(m.in_air[i]),
-                          Mode.NAMES[m.mode[i]], float(age[i]), True)
+                          Mode.NAMES[m.mode[i]] if m.armed[i] or m.mode[i] != Mode.IDLE else "disarmed",
+                          float(age[i]), True)
             for i, name in enumerate(self._names)
         )
 

@@ -264,6 +264,15 @@ def install_mavsdk_logging() -> None:
     _logging_installed = True
 
 
+def _mode_name(v: "_Vehicle") -> str:
+    """PX4's flight mode as the other backends name it: on the ground "disarmed" or "idle"."""
+    if not v.armed:
+        return "disarmed"
+    if not v.in_air and v.mode not in (FlightMode.TAKEOFF, FlightMode.LAND, FlightMode.OFFBOARD):
+        return "idle"
+    return _MODE_NAMES.get(v.mode, "unknown")
+
+
 # --- per-vehicle state -------------------------------------------------------------------------
 class _Vehicle:
     """Plugins and last-known telemetry of one vehicle (written by MAVSDK's threads)."""
@@ -445,7 +454,7 @@ class MavsdkFleet:
         age = self.poses().age(self._clock.now())
         return tuple(
             VehicleStatus(v.name, LinkState.LOST if v.lost else LinkState.CONNECTED, v.armed, v.in_air,
-                          _MODE_NAMES.get(v.mode, "unknown"), float(age[v.index]), v.health_ok and not v.lost)
+                          _mode_name(v), float(age[v.index]), v.health_ok and not v.lost)
             for v in self._vehicles
         )
 

@@ -88,8 +88,9 @@ def test_takeoff_hold_land_cycle():
     fleet = IdealFleet(("a", "b"), np.array([[0.0, 0, 0.05], [1, 0, 0.05]]))
     with pytest.raises(FleetError, match="not armed"):
         fleet.takeoff(1.0)
+    assert [s.mode for s in fleet.status()] == ["disarmed", "disarmed"]
     fleet.arm()
-    assert all(s.armed and not s.in_air for s in fleet.status())
+    assert all(s.armed and not s.in_air and s.mode == "idle" for s in fleet.status())
     fleet.takeoff(1.2)
     fleet.clock.sleep(0.6)  # climbing at 1 m/s
     z = fleet.poses().positions[:, 2]
