@@ -269,7 +269,7 @@ def test_takeoff_refused_while_mocap_stale():
         group.stop()
 
 
-def test_repeated_system_id_is_refused_with_a_clear_error():
+def test_repeated_system_id_is_refused_with_a_clear_error(caplog):
     ports = free_udp_ports(2)
     group = Px4EmulatorGroup(ports, START[:2], system_ids=[7, 7]).start()
     try:
@@ -279,8 +279,11 @@ def test_repeated_system_id_is_refused_with_a_clear_error():
             def latest(self):
                 raise AssertionError("not reached")
 
-        with pytest.raises(FleetError, match="both report system id 7"):
-            MavsdkFleet(links, Nowhere(), MavsdkConfig(discovery_timeout_s=4.0))
+        with caplog.at_level("INFO", logger="mavsdk"):
+            with pytest.raises(FleetError, match="both report system id 7"):
+                MavsdkFleet(links, Nowhere(), MavsdkConfig(discovery_timeout_s=4.0))
+        # MAVSDK's own log went to logging, not stdout.
+        assert any(r.name == "mavsdk" and "New system" in r.getMessage() for r in caplog.records)
         shared = [VehicleLink("a", "udpin://127.0.0.1:1"), VehicleLink("b", "udpin://127.0.0.1:1")]
         with pytest.raises(FleetError, match="give each its system_id"):
             MavsdkFleet(shared, Nowhere())
@@ -302,7 +305,11 @@ def test_geofence_clips_setpoints_before_they_leave():
         assert last.position_ned[1] == pytest.approx(3.0)  # NED east = world x
         ev = [e for e in fleet.events() if e.kind == "geofence_clip"]
         assert len(ev) == 1 and ev[0].data["clipped"][0] == pytest.approx(3.0)
-        fleet.land()
+        # Emergency stop: motors off at once, the vehicle falls to the floor.
+        fleet.emergency_stop()
+        assert [(e.kind, e.detail) for e in fleet.events()] == [("emergency_stop", "kill: SUCCESS")]
+        wait_until(fleet, lambda: not fleet.status()[0].armed and fleet.poses().positions[0, 2] < 0.01, 2.0,
+                   "fall")
     finally:
         fleet.close()
         group.stop()
