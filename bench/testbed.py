@@ -18,7 +18,9 @@ over the radio; IMU; onboard estimator, modes and SE(3) controller at 240 Hz, on
   over the same IMU input: how much vectorising buys.
 
 Each figure is the median of ``--repeats`` runs of ``--seconds`` simulated seconds (after an
-untimed take-off). Reference, measured on this kind of machine with gym-pybullet-drones (see
+untimed take-off), the variants interleaved run by run; each is given per wall second and, in
+brackets, per CPU second of this process (steadier when other work shares the cores: on an idle
+machine the two agree). Ratios are medians of the per-run ratios of CPU figures. Reference, measured on this kind of machine with gym-pybullet-drones (see
 FIELD-NOTES): 31.8 / 8.6 / 3.5 / 0.71 for 1 / 4 / 10 / 50 drones with 48 Hz control and 7.8 / 2.1 /
 0.85 / 0.17 with 240 Hz control.
 
@@ -55,9 +57,21 @@ def _starts(n: int) -> tuple[tuple[VehicleStart, ...], RoomConfig]:
     return starts, RoomConfig((-1.0, -1.0, 0.0), (hi + 1.0, hi + 1.0, 3.0))
 
 
+class _Timer:
+    """Wall and process-CPU time of a block (CPU time is steady on a shared, busy machine)."""
+
+    def __enter__(self) -> "_Timer":
+        self.wall0, self.cpu0 = time.perf_counter(), time.process_time()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.wall = time.perf_counter() - self.wall0
+        self.cpu = time.process_time() - self.cpu0
+
+
 def lab_rtf(n: int, seconds: float, rotor_forces: str = "per_rotor", camera: bool = False,
-            seed: int = 0) -> float:
-    """Real-time factor of a Lab of ``n`` hovering vehicles over ``seconds`` simulated."""
+            seed: int = 0) -> tuple[float, float]:
+    """Real-time factor (wall, CPU) of a Lab of ``n`` hovering vehicles over ``seconds``."""
     starts, room = _starts(n)
     cams = (CameraConfig(position=(-3.0, -3.0, 3.0), target=(room.hi_m[0] / 2, room.hi_m[1] / 2, 0.5),
                          width=640, height=480, rate_hz=1.0),) if camera else ()
@@ -73,19 +87,18 @@ def lab_rtf(n: int, seconds: float, rotor_forces: str = "per_rotor", camera: boo
         hold = lab.poses().positions
         steps = int(round(seconds / lab.dt))
         every = int(round(1.0 / (50.0 * lab.dt)))  # setpoints at 50 Hz (about: 48 Hz at 240 Hz)
-        t0 = time.perf_counter()
-        for k in range(steps):
-            if k % every == 0:
-                lab.send_setpoints(hold)
-            lab.step()
-        wall = time.perf_counter() - t0
+        with _Timer() as tm:
+            for k in range(steps):
+                if k % every == 0:
+                    lab.send_setpoints(hold)
+                lab.step()
         lab.frames()
-        return seconds / wall
+        return seconds / tm.wall, seconds / tm.cpu
     finally:
         lab.close()
 
 
-def physics_rtf(n: int, seconds: float) -> float:
+def physics_rtf(n: int, seconds: float) -> tuple[float, float]:
     """PyBullet alone: the same bodies, per-rotor forces, drag and torque applied and states read
     every step, no sensors and no onboard software."""
     starts, room = _starts(n)
@@ -99,7 +112,7 @@ def physics_rtf(n: int, seconds: float) -> float:
         apply_force, apply_torque = p.applyExternalForce, p.applyExternalTorque
         get_pose, get_vel = p.getBasePositionAndOrientation, p.getBaseVelocity
         link, wf = p.LINK_FRAME, p.WORLD_FRAME
-        t0 = time.perf_counter()
+        tm = _Timer().__enter__()
         for _ in range(steps):
             for b in bodies:
                 for j in range(4):
@@ -110,13 +123,14 @@ def physics_rtf(n: int, seconds: float) -> float:
             for b in bodies:
                 get_pose(b, physicsClientId=cid)
                 get_vel(b, physicsClientId=cid)
-        return seconds / (time.perf_counter() - t0)
+        tm.__exit__()
+        return seconds / tm.wall, seconds / tm.cpu
     finally:
         world.close()
 
 
 def onboard_speedup(n: int, steps: int = 240) -> tuple[float, float]:
-    """(vectorised steps/s, ratio vectorised / per-vehicle loop) of the onboard software."""
+    """(vectorised steps per CPU s, speed-up over a per-vehicle loop) of the onboard software."""
     model = load_vehicle("px4_250")
     ctrl = load_controller("px4_250")
     dt = 1 / 240
@@ -133,25 +147,25 @@ def onboard_speedup(n: int, steps: int = 240) -> tuple[float, float]:
 
     vec = Onboard(model, n, dt, ctrl)
     prime(vec, n)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for k in range(steps):
         t = (k + 1) * dt
         if k % 2 == 0:
             vec.receive_mocap(np.arange(n), np.full(n, t), np.zeros((n, 3)), q)
         vec.step(t, gyro[k], accel[k])
-    t_vec = time.perf_counter() - t0
+    t_vec = time.process_time() - t0
     singles = [Onboard(model, 1, dt, ctrl) for _ in range(n)]
     for ob in singles:
         prime(ob, 1)
     zero = np.zeros((1, 3))
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for k in range(steps):
         t = (k + 1) * dt
         for i, ob in enumerate(singles):
             if k % 2 == 0:
                 ob.receive_mocap(np.zeros(1, dtype=int), np.full(1, t), zero, q[:1])
             ob.step(t, gyro[k, i:i + 1], accel[k, i:i + 1])
-    t_loop = time.perf_counter() - t0
+    t_loop = time.process_time() - t0
     return steps / t_vec, t_loop / t_vec
 
 
@@ -161,21 +175,28 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=2.0, help="simulated seconds per timed run")
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args(argv)
-    print(f"real-time factor (simulated s per wall s), median of {args.repeats} x {args.seconds} s; "
-          "240 Hz physics, 240 Hz onboard control, 100 Hz VICON, 50 Hz setpoints")
-    header = (f"{'N':>4} {'physics':>9} {'lab':>8} {'lab/phys':>9} {'lab_wrench':>11} "
-              f"{'lab_cam':>8} {'cam/lab':>8} {'onboard steps/s':>16} {'vec x loop':>11}")
-    print(header)
+    print(f"real-time factor (simulated s per wall s; in brackets per CPU s of this process), "
+          f"median of {args.repeats} interleaved runs of {args.seconds} s; 240 Hz physics, 240 Hz "
+          "onboard control, 100 Hz VICON, 50 Hz setpoints; ratios are medians of per-run ratios")
+    print(f"{'N':>4} {'physics':>15} {'lab':>13} {'lab/phys':>9} {'lab_wrench':>13} "
+          f"{'lab_cam':>13} {'cam/lab':>8} {'onboard st/s':>13} {'vec x loop':>11}")
+    med = statistics.median
     for n in args.sizes:
         seconds = args.seconds if n <= 50 else max(args.seconds / 2, 0.5)
-        phys = statistics.median(physics_rtf(n, seconds) for _ in range(args.repeats))
-        lab = statistics.median(lab_rtf(n, seconds, seed=r) for r in range(args.repeats))
-        wrench = statistics.median(lab_rtf(n, seconds, "wrench", seed=r) for r in range(args.repeats))
-        cam = statistics.median(lab_rtf(n, max(seconds, 2.0), camera=True, seed=r)
-                                for r in range(args.repeats))
+        runs = []
+        for r in range(args.repeats):  # interleaved, so that a busy spell hits every variant
+            runs.append((physics_rtf(n, seconds), lab_rtf(n, seconds, seed=r),
+                         lab_rtf(n, seconds, "wrench", seed=r),
+                         lab_rtf(n, max(seconds, 2.0), camera=True, seed=r)))
+        col = [[run[k] for run in runs] for k in range(4)]
+        wall = [med(x[0] for x in c) for c in col]
+        cpu = [med(x[1] for x in c) for c in col]
+        lab_phys = med(run[1][1] / run[0][1] for run in runs)
+        cam_lab = med(run[3][1] / run[1][1] for run in runs)
         ob_rate, ob_x = onboard_speedup(n)
-        print(f"{n:>4} {phys:>9.2f} {lab:>8.2f} {lab / phys:>9.2f} {wrench:>11.2f} "
-              f"{cam:>8.2f} {cam / lab:>8.2f} {ob_rate:>16.0f} {ob_x:>11.1f}", flush=True)
+        fmt = [f"{w:6.2f} ({c:6.2f})" for w, c in zip(wall, cpu)]
+        print(f"{n:>4} {fmt[0]:>15} {fmt[1]:>13} {lab_phys:>9.3f} {fmt[2]:>13} {fmt[3]:>13} "
+              f"{cam_lab:>8.2f} {ob_rate:>13.0f} {ob_x:>11.1f}", flush=True)
     return 0
 
 

@@ -43,8 +43,9 @@ class Imu:
         self.config = config
         self.rng = rng
         self.n = int(n)
-        self.gyro_bias = rng.normal(0.0, config.gyro_bias_std, (self.n, 3)) if config.gyro_bias_std else np.zeros((self.n, 3))
-        self.accel_bias = rng.normal(0.0, config.accel_bias_std, (self.n, 3)) if config.accel_bias_std else np.zeros((self.n, 3))
+        # Drawn in a fixed order whatever the settings, so one seed gives one sequence.
+        self.gyro_bias = rng.normal(0.0, 1.0, (self.n, 3)) * config.gyro_bias_std
+        self.accel_bias = rng.normal(0.0, 1.0, (self.n, 3)) * config.accel_bias_std
         rate = 1.0 / dt
         self._gyro_std = config.gyro_noise_density * np.sqrt(rate)
         self._accel_std = config.accel_noise_density * np.sqrt(rate)

@@ -201,8 +201,9 @@ class Onboard:
         return refused
 
     def _hold_here(self, mask: np.ndarray) -> None:
-        self.hold_point[mask] = self.estimator.position[mask]
-        self.hold_yaw[mask] = yaw_of(self.estimator.rotation[mask]) if mask.any() else self.hold_yaw[mask]
+        if mask.any():
+            self.hold_point[mask] = self.estimator.position[mask]
+            self.hold_yaw[mask] = yaw_of(self.estimator.rotation[mask])
 
     def hold(self, which=None) -> dict[int, str]:
         """Hold the present (estimated) position; latched until :meth:`offboard`."""

@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["cross", "quat_to_matrix", "matrix_to_quat", "exp_so3", "log_so3", "hat", "yaw_of", "quat_from_yaw"]
+__all__ = ["cross", "quat_to_matrix", "matrix_to_quat", "exp_so3", "log_so3", "hat", "yaw_of",
+           "quat_from_yaw"]
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -135,7 +135,8 @@ class Lab:
         self.imu = Imu(self.n, dt, c.imu, r_imu)
         self.vicon = Vicon(c.vicon, self.n, r_vicon, names=self.names)
         self.radio = RadioLink(c.radio, self.n, r_radio, names=self.names)
-        self.mocap_link = RadioLink(c.radio, self.n, r_mocap, names=self.names) if c.forward_mocap_by_radio else None
+        self.mocap_link = (RadioLink(c.radio, self.n, r_mocap, names=self.names)
+                           if c.forward_mocap_by_radio else None)
         self.cameras = [Camera(self.world.client_id, cc, name=f"camera{i}") for i, cc in enumerate(c.cameras)]
         self._index = {name: i for i, name in enumerate(self.names)}
         n = self.n
@@ -181,7 +182,7 @@ class Lab:
             else:
                 link = self.mocap_link
                 for k, i in enumerate(arrived.vehicle.tolist()):
-                    link.send(t, i, k_payload(arrived, k))
+                    link.send(t, i, _pose_payload(arrived, k))
         self._deliver(t)
         gyro, accel = self.imu.measure(world.rotations, world.angular_velocities, world.accelerations)
         commands = onboard.step(t, gyro, accel)
@@ -280,8 +281,8 @@ class Lab:
         idx = self._select(names)
         k = len(idx)
         pos = np.asarray(positions, dtype=float).reshape(k, 3)
-        vel = np.zeros((k, 3)) if velocities is None else np.asarray(velocities, dtype=float).reshape(k, 3)
-        acc = np.zeros((k, 3)) if accelerations is None else np.asarray(accelerations, dtype=float).reshape(k, 3)
+        vel = np.zeros((k, 3)) if velocities is None else np.asarray(velocities, float).reshape(k, 3)
+        acc = np.zeros((k, 3)) if accelerations is None else np.asarray(accelerations, float).reshape(k, 3)
         yaw = np.zeros(k) if yaws is None else np.asarray(yaws, dtype=float).reshape(k)
         if not (np.isfinite(pos).all() and np.isfinite(vel).all() and np.isfinite(acc).all()
                 and np.isfinite(yaw).all()):
@@ -352,6 +353,6 @@ class Lab:
         self.close()
 
 
-def k_payload(s: ViconSamples, k: int) -> tuple[float, np.ndarray, np.ndarray]:
+def _pose_payload(s: ViconSamples, k: int) -> tuple[float, np.ndarray, np.ndarray]:
     """The radio payload forwarding sample ``k`` of ``s``: (capture time, position, quaternion)."""
     return (float(s.capture_times[k]), s.positions[k], s.quaternions[k])

@@ -124,15 +124,16 @@ def vehicle_urdf(model: QuadrotorModel) -> str:
     bx, by, bz = model.body_size_m
     r = model.rotor_positions
     disc = 0.008
-    parts_col = [f'<collision><origin xyz="0 0 0"/><geometry><box size="{bx} {by} {bz}"/></geometry></collision>']
-    parts_vis = [f'<visual><origin xyz="0 0 0"/><geometry><box size="{bx} {by} {bz}"/></geometry>'
+    box = f'<geometry><box size="{bx} {by} {bz}"/></geometry>'
+    disc_geom = f'<geometry><cylinder radius="{model.prop_radius_m}" length="{disc}"/></geometry>'
+    parts_col = [f'<collision><origin xyz="0 0 0"/>{box}</collision>']
+    parts_vis = [f'<visual><origin xyz="0 0 0"/>{box}'
                  '<material name="body"><color rgba="0.15 0.15 0.18 1"/></material></visual>']
     for j, (x, y, z) in enumerate(r):
-        parts_col.append(f'<collision><origin xyz="{x} {y} {z}"/><geometry><cylinder radius="{model.prop_radius_m}" '
-                         f'length="{disc}"/></geometry></collision>')
+        parts_col.append(f'<collision><origin xyz="{x} {y} {z}"/>{disc_geom}</collision>')
         colour = "0.85 0.2 0.15 0.9" if x > 0 else "0.2 0.6 0.9 0.9"  # front red, rear blue
-        parts_vis.append(f'<visual><origin xyz="{x} {y} {z}"/><geometry><cylinder radius="{model.prop_radius_m}" '
-                         f'length="{disc}"/></geometry><material name="prop{j}"><color rgba="{colour}"/></material></visual>')
+        parts_vis.append(f'<visual><origin xyz="{x} {y} {z}"/>{disc_geom}'
+                         f'<material name="prop{j}"><color rgba="{colour}"/></material></visual>')
         length = float(np.hypot(x, y))
         yaw = float(np.arctan2(y, x))
         parts_vis.append(f'<visual><origin xyz="{x / 2} {y / 2} {z / 2}" rpy="0 0 {yaw}"/><geometry>'
@@ -203,6 +204,7 @@ class World:
         self._active: dict[tuple[int, int], ContactEvent] = {}
         self._last_touch: dict[tuple[int, int], float] = {}
         self._release_steps = config.contact_release_s
+        self._prev_velocities = self.velocities
         self.truth.record(self.time, self.positions.copy(), self.quaternions.copy(),
                           self.velocities.copy(), self.angular_velocities.copy())
         p.performCollisionDetection(physicsClientId=cid)
@@ -272,12 +274,18 @@ class World:
         cid = self.client_id
         get_pose = p.getBasePositionAndOrientation
         get_vel = p.getBaseVelocity
-        poses = [get_pose(b, physicsClientId=cid) for b in self.bodies]
-        vels = [get_vel(b, physicsClientId=cid) for b in self.bodies]
-        self.positions = np.array([q[0] for q in poses])
-        self.quaternions = np.array([q[1] for q in poses])
-        self.velocities = np.array([v[0] for v in vels])
-        self.angular_velocities = np.array([v[1] for v in vels])
+        pos, quat, vel, ang = [], [], [], []
+        for b in self.bodies:
+            x, q = get_pose(b, cid)
+            v, w = get_vel(b, cid)
+            pos.append(x)
+            quat.append(q)
+            vel.append(v)
+            ang.append(w)
+        self.positions = np.array(pos)
+        self.quaternions = np.array(quat)
+        self.velocities = np.array(vel)
+        self.angular_velocities = np.array(ang)
 
     def step(self, rotor_commands: np.ndarray, powered: np.ndarray | None = None) -> None:
         """Advance one physics step with rotor-speed commands (N, 4) rad/s held over the step.
@@ -299,26 +307,25 @@ class World:
         world_frame = p.WORLD_FRAME
         pos = self.positions.tolist()
         if self.config.rotor_forces == "per_rotor":
-            link_frame = p.LINK_FRAME
-            rp = self._rotor_pos
-            th = thrusts.tolist()
-            dw = drag_world.tolist()
+            lf = p.LINK_FRAME
+            r0, r1, r2, r3 = self._rotor_pos
             tq = (R[:, :, 2] * yaw_torque[:, None]).tolist()
-            for i, b in enumerate(self.bodies):
-                ti = th[i]
-                for j in range(4):
-                    apply_force(b, -1, (0.0, 0.0, ti[j]), rp[j], link_frame, physicsClientId=cid)
-                apply_force(b, -1, dw[i], pos[i], world_frame, physicsClientId=cid)
-                apply_torque(b, -1, tq[i], world_frame, physicsClientId=cid)
+            for b, ti, di, pi, qi in zip(self.bodies, thrusts.tolist(), drag_world.tolist(), pos, tq):
+                apply_force(b, -1, (0.0, 0.0, ti[0]), r0, lf, cid)
+                apply_force(b, -1, (0.0, 0.0, ti[1]), r1, lf, cid)
+                apply_force(b, -1, (0.0, 0.0, ti[2]), r2, lf, cid)
+                apply_force(b, -1, (0.0, 0.0, ti[3]), r3, lf, cid)
+                apply_force(b, -1, di, pi, world_frame, cid)
+                apply_torque(b, -1, qi, world_frame, cid)
         else:
             total = thrusts.sum(axis=1)
             force = (R[:, :, 2] * total[:, None] + drag_world).tolist()
             mxy = thrusts @ self._alloc_torque.T  # (N, 2)
             torque_body = np.column_stack([mxy, yaw_torque])
             torque = np.einsum("nij,nj->ni", R, torque_body).tolist()
-            for i, b in enumerate(self.bodies):
-                apply_force(b, -1, force[i], pos[i], world_frame, physicsClientId=cid)
-                apply_torque(b, -1, torque[i], world_frame, physicsClientId=cid)
+            for b, fi, pi, qi in zip(self.bodies, force, pos, torque):
+                apply_force(b, -1, fi, pi, world_frame, cid)
+                apply_torque(b, -1, qi, world_frame, cid)
         prev_v = self.velocities
         p.stepSimulation(physicsClientId=cid)
         self.steps += 1
@@ -326,9 +333,10 @@ class World:
         self._prev_velocities = prev_v
         self._read_states()
         self.accelerations = (self.velocities - prev_v) / dt
-        self.rotations = quat_to_matrix(self.quaternions)
+        self.rotations = quat_to_matrix(self.quaternions, normalise=False)
+        airborne = self.positions[:, 2] > self.model.rest_height_m + 0.05
         self.truth.record(self.time, self.positions, self.quaternions, self.velocities,
-                          self.angular_velocities, in_air=self.positions[:, 2] > self.model.rest_height_m + 0.05)
+                          self.angular_velocities, in_air=airborne)
         self._contacts_update()
 
     # --- contacts ---
@@ -370,7 +378,7 @@ class World:
             return None  # bar standing on the floor
         if ka != "vehicle":
             a, b, ka, kb = b, a, kb, ka
-        prev_v = getattr(self, "_prev_velocities", self.velocities)
+        prev_v = self._prev_velocities
         va = prev_v[self._body_index[a]]
         vb = prev_v[self._body_index[b]] if kb == "vehicle" else np.zeros(3)
         speed = 0.0 if initial else float(np.linalg.norm(va - vb))

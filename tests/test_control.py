@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from drones.config import ConfigError
-from drones.control import Controller, ControllerConfig, load_controller
+from drones.control import Controller, load_controller
 from drones.model import load_vehicle
 from drones.rotations import exp_so3
 from testbed.lab import Lab, LabConfig

@@ -55,7 +55,8 @@ def test_hover_10s_within_2cm_with_vicon_noise_and_10ms_latency(vehicle):
     h = lab.truth.history()
     sel = h.times >= t0
     err = np.linalg.norm(h.positions[sel, 0] - target[0], axis=1)
-    print(f"hover {vehicle}: max error {err.max() * 1000:.1f} mm, RMS {np.sqrt(np.mean(err**2)) * 1000:.1f} mm")
+    rms = np.sqrt(np.mean(err**2))
+    print(f"hover {vehicle}: max error {err.max() * 1000:.1f} mm, RMS {rms * 1000:.1f} mm")
     assert err.max() < 0.02, f"hover error max {err.max():.4f} m"
     assert lab.truth.collisions() == []
     lab.close()
