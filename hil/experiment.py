@@ -30,6 +30,7 @@ from guidance.trajectory import Trajectory, sample_many
 from hil.experiment_config import Experiment, formation_vector
 from hil.bag import BagRecorder, InfeasibleEvent
 from hil.interface import Fleet, FleetError, SafetyEvent, SetpointBatch
+from hil.monitors import EmergencyStop, MonitorVerdict, SafetyMonitor
 
 __all__ = ["NEAR_MISS_FACTORS", "RunLog", "RunStopped", "TruthProbe", "run_experiment"]
 
@@ -135,7 +136,8 @@ class _MocapState:
 class _Run:
     def __init__(self, exp: Experiment, fleet: Fleet, truth: TruthProbe | None,
                  recorder: BagRecorder | None, frame_hook: Callable[[float, bool], None] | None,
-                 progress: Callable[[float, str], None] | None, stop: Callable[[], bool]) -> None:
+                 progress: Callable[[float, str], None] | None, stop: Callable[[], bool],
+                 emergency: EmergencyStop | None = None) -> None:
         self.exp = exp
         self.fleet = fleet
         self.clock = fleet.clock
@@ -161,6 +163,7 @@ class _Run:
         self.plan_settings = replace(exp.planner, rcol=exp.planner.rcol + m,
                                      obstacle_radius=exp.planner.obstacle_radius + m)
         self.mpc = MpcScp(self.plan_settings, exp.mpc)
+        self.monitor = SafetyMonitor(exp.monitor, self.names, emergency)
 
     # ------------------------------------------------------------------ ticking
     def _read(self) -> None:
@@ -170,6 +173,21 @@ class _Run:
             self.rec.record_mocap(snap)
         for ev in self.fleet.events():
             self._event(ev)
+        self._act(self.monitor.check(self.clock.now(), snap, self.active))
+
+    def _act(self, verdict: MonitorVerdict) -> None:
+        """Carry out the safety monitor's verdict: report, hold, land, or stop the run."""
+        if verdict.quiet:
+            return
+        for ev in verdict.events:
+            self._event(ev)
+        for names, command in ((verdict.land, self.fleet.land), (verdict.hold, self.fleet.hold)):
+            if names:
+                command(tuple(names))
+                self.active[[self.names.index(nm) for nm in names]] = False
+        if verdict.stop:
+            raise RunStopped("safety monitor: " + (verdict.events[-1].kind if verdict.events
+                                                   else "no vehicle left to fly"))
 
     def _event(self, ev: SafetyEvent) -> None:
         entry = {"time": ev.time, "vehicle": ev.vehicle, "kind": ev.kind, "detail": ev.detail}
@@ -448,19 +466,28 @@ def run_experiment(exp: Experiment, fleet: Fleet, truth: TruthProbe | None = Non
                    recorder: BagRecorder | None = None,
                    frame_hook: Callable[[float, bool], None] | None = None,
                    progress: Callable[[float, str], None] | None = None,
-                   stop: Callable[[], bool] = lambda: False) -> RunResult:
-    """Fly ``exp`` on ``fleet``; always ends with the vehicles landed (or landing)."""
-    run = _Run(exp, fleet, truth, recorder, frame_hook, progress, stop)
+                   stop: Callable[[], bool] = lambda: False,
+                   emergency: EmergencyStop | None = None) -> RunResult:
+    """Fly ``exp`` on ``fleet``; always ends with the vehicles landed (or landing).
+
+    ``stop()`` True asks for a clean stop (land, write everything); ``emergency`` (triggered
+    from the keyboard or the API) stops the run at once after the fleet's emergency stop.
+    """
+    run = _Run(exp, fleet, truth, recorder, frame_hook, progress, stop, emergency)
     ended_by, reason = "completed", ""
     try:
         run.prepare()
         {"scp": run.fly_scp, "mpc_scp": run.fly_mpc, "psg_mpc": run.fly_psg}[exp.mode]()
     except RunStopped as exc:
         ended_by, reason = "safety", str(exc)
+        if emergency is not None and emergency.requested:
+            ended_by, reason = "emergency_stop", emergency.reason
         log.warning("run stopped: %s", exc)
     except KeyboardInterrupt:
         ended_by, reason = "interrupted", "operator interrupt"
-        log.warning("run interrupted by the operator; landing")
+        if emergency is not None and emergency.requested:
+            ended_by, reason = "emergency_stop", emergency.reason
+        log.warning("run stopped by the operator (%s)", reason)
     except FleetError as exc:
         ended_by, reason = "safety", str(exc)
         log.error("fleet refused: %s", exc)

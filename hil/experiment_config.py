@@ -15,7 +15,9 @@ each a frozen dataclass of the module that uses it:
 - ``[psg]``: bins (:class:`guidance.bins.BinGrid`), formation, iterations, schedule of
   formation changes and damage (:class:`guidance.psg.Damage`), estimate settings;
 - ``[outputs]``: camera, time-lapse and video settings;
-- ``[hardware]``: the MAVSDK backend's VICON bridge port and MAVSDK settings.
+- ``[hardware]``: the MAVSDK backend's VICON bridge port and MAVSDK settings;
+- ``[monitor]``: the safety monitor (:class:`hil.monitors.MonitorConfig`; its geofence is the
+  room and its collision radius the planner's ``rcol``).
 
 Mistakes (unknown key, missing key, wrong type, value out of range, inconsistent sections) raise
 :class:`drones.config.ConfigError` naming the file, the dotted key and what is allowed.
@@ -36,6 +38,7 @@ from guidance.mpc import MpcSettings
 from guidance.psg import Damage, PsgSettings
 from guidance.scp import ScpSettings
 from hil.mavsdk import MavsdkConfig
+from hil.monitors import MonitorConfig
 from testbed.camera import CameraConfig
 from testbed.radio import RadioConfig
 from testbed.vicon import ViconConfig
@@ -176,6 +179,7 @@ class Experiment:
     psg: PsgSection | None = None
     outputs: OutputsConfig = OutputsConfig()
     hardware: HardwareConfig = HardwareConfig()
+    monitor: MonitorConfig = MonitorConfig()
     source: str = field(default="<memory>", init=False, compare=False)
     text: str = field(default="", init=False, compare=False, repr=False)
 
@@ -260,10 +264,12 @@ def load_experiment(name_or_path: str | Path, seed: int | None = None) -> Experi
     """Load and validate an experiment (a shipped name or a path); ``seed`` overrides the file's."""
     path = experiment_path(name_or_path)
     table = load_toml(path)
-    for key in ("room_lo", "room_hi"):
-        if isinstance(table.get("planner"), dict) and key in table["planner"]:
-            raise ConfigError(str(path), f"planner.{key}",
-                              "the planner's room bounds come from [room] (lo_m, hi_m)")
+    for section, key in (("planner", "room_lo"), ("planner", "room_hi"),
+                         ("monitor", "geofence_lo_m"), ("monitor", "geofence_hi_m"),
+                         ("monitor", "rcol_m")):
+        if isinstance(table.get(section), dict) and key in table[section]:
+            raise ConfigError(str(path), f"{section}.{key}",
+                              "set from [room] (lo_m, hi_m) and planner.rcol, not here")
     exp = from_table(Experiment, table, str(path))
     if seed is not None:
         if seed < 0:
@@ -271,6 +277,14 @@ def load_experiment(name_or_path: str | Path, seed: int | None = None) -> Experi
         exp = dataclasses.replace(exp, seed=seed)
     object.__setattr__(exp, "planner", dataclasses.replace(
         exp.planner, room_lo=exp.room.lo_m, room_hi=exp.room.hi_m))
+    try:
+        monitor = dataclasses.replace(
+            exp.monitor, geofence_lo_m=exp.room.lo_m, geofence_hi_m=exp.room.hi_m,
+            rcol_m=exp.planner.rcol,
+            hard_limit_m=min(exp.monitor.hard_limit_m, 0.6 * exp.planner.rcol))
+    except ValueError as exc:
+        raise ConfigError(str(path), "monitor", str(exc)) from None
+    object.__setattr__(exp, "monitor", monitor)
     object.__setattr__(exp, "source", str(path))
     object.__setattr__(exp, "text", path.read_text())
     if exp.psg is not None:

@@ -22,6 +22,7 @@ from hil.bag import BagRecorder
 from hil.experiment import RunResult, TruthProbe, run_experiment
 from hil.experiment_config import Experiment
 from hil.interface import Fleet
+from hil.monitors import EmergencyStop
 from hil.pacing import PacedFleet
 from hil.report import write_report
 
@@ -60,11 +61,11 @@ def make_backend(exp: Experiment, backend: str, gui: bool = False) -> Backend:
 
 
 class _Interrupts:
-    """SIGINT once: stop cleanly; twice: emergency stop. SIGTERM: stop cleanly."""
+    """SIGINT once: stop cleanly (land, write everything); twice: emergency stop of every
+    vehicle. SIGTERM: stop cleanly."""
 
-    def __init__(self, fleet: Fleet) -> None:
-        self.fleet = fleet
-        self.count = 0
+    def __init__(self, emergency: EmergencyStop) -> None:
+        self.emergency = emergency
         self._old: dict[int, Any] = {}
 
     def __enter__(self) -> "_Interrupts":
@@ -74,16 +75,12 @@ class _Interrupts:
         return self
 
     def _handle(self, signum: int, frame: Any) -> None:
-        self.count += 1
-        if signum == signal.SIGINT and self.count >= 2:
-            log.error("second Ctrl-C: emergency stop of every vehicle")
-            self.fleet.emergency_stop()
+        if signum == signal.SIGINT:
+            if not self.emergency.press():
+                log.warning("Ctrl-C: stopping the run cleanly (Ctrl-C again: emergency stop)")
         else:
-            log.warning("signal %d: stopping the run cleanly (Ctrl-C again for an emergency stop)",
-                        signum)
-
-    def stop_requested(self) -> bool:
-        return self.count > 0
+            self.emergency.presses = max(1, self.emergency.presses)
+            log.warning("signal %d: stopping the run cleanly", signum)
 
     def __exit__(self, *exc: Any) -> None:
         for sig, old in self._old.items():
@@ -114,10 +111,11 @@ def execute(exp: Experiment, backend: str, out: Path, realtime: bool = False, gu
                 handle_signals=False,
             )
         hook = be.pictures.frame if be.pictures is not None else None
-        with _Interrupts(be.fleet) as interrupts:
+        emergency = EmergencyStop(on_trigger=lambda reason: be.fleet.emergency_stop())
+        with _Interrupts(emergency):
             result = run_experiment(exp, fleet, truth=be.truth, recorder=recorder,
                                     frame_hook=hook, progress=progress,
-                                    stop=interrupts.stop_requested)
+                                    stop=lambda: emergency.stop_requested, emergency=emergency)
         if be.pictures is not None:
             try:
                 extra.update(be.pictures.finish(out))

@@ -61,7 +61,7 @@ MISTAKES = [
     (lambda t: t.replace("count = 4", "count = 4.5"), "vehicles.count", "integer"),
     (lambda t: t.replace("rate_hz = 100.0", "rate_hz = 0.0"), "vicon.rate_hz", "> 0"),
     (lambda t: t.replace('formation = "uniform"', 'formation = "no_such_mask"'), "psg.formation", ""),
-    (lambda t: t.replace("iterations = 4", "iterations = 0"), "psg.iterations", ">= 1"),
+    (lambda t: t.replace("iterations = 8", "iterations = 0"), "psg.iterations", ">= 1"),
     (lambda t: t.replace("seed = 3", "seed = -1"), "seed", ">= 0"),
     (lambda t: t.replace("[room]", "[room]\nlo_m = [-3.0, -3.0]\n#", 1), "room.lo_m", "3 items"),
 ]
