@@ -726,7 +726,7 @@ def _scp_loop(
     active: np.ndarray,
     avoid_steps: int,
     t0: float,
-    nominal_init: np.ndarray | None = None,
+    nominal_init: dict[int, np.ndarray] | None = None,
     previous: Sequence[Trajectory | None] | None = None,
 ) -> tuple[np.ndarray, list[InfeasibilityEvent], int, bool, int, np.ndarray, set[int]]:
     """Method 2 on one grid. ``neighbours[j, i]``: agent j avoids agent i; ``bar_mask[j, b]``:
@@ -783,7 +783,9 @@ def _scp_loop(
                 slack_agents.add(j)
         u_all[j] = u
         pts[j] = prob.points(x0, u)
-    nominal = pts.copy() if nominal_init is None else nominal_init.copy()
+    nominal = pts.copy()
+    for j, arr in (nominal_init or {}).items():
+        nominal[j] = arr
 
     bar_pts = None
     if bars_xy.shape[0]:
