@@ -230,6 +230,11 @@ class WallClock:
     def __init__(self) -> None:
         self._t0 = time.monotonic()
 
+    @property
+    def dt(self) -> float:
+        """0: wall time is continuous (the lockstep clocks give their step here)."""
+        return 0.0
+
     def now(self) -> float:
         return time.monotonic() - self._t0
 

@@ -61,9 +61,16 @@ def test_backend_class_matches_fleet(cls):
             assert a == b, f"{cls.__name__}.{name}{inspect.signature(ours)} != Fleet.{name}{inspect.signature(theirs)}"
 
 
+CLOCK = _protocol_members(Clock) | {"dt"}  # dt: the lockstep step, s (0 for wall time), for bags
+
+
 @pytest.mark.parametrize("cls", [LockstepClock, SimClock, WallClock], ids=lambda c: c.__name__)
 def test_clock_classes_match_clock(cls):
-    assert _public(cls) == _protocol_members(Clock)
+    assert _public(cls) == CLOCK
+    for name in _protocol_members(Clock):
+        a = [(p.name, p.kind) for p in inspect.signature(getattr(cls, name)).parameters.values()]
+        b = [(p.name, p.kind) for p in inspect.signature(getattr(Clock, name)).parameters.values()]
+        assert a == b, name
 
 
 def test_live_instances_have_no_extra_public_attributes():
@@ -77,7 +84,8 @@ def test_live_instances_have_no_extra_public_attributes():
             assert isinstance(fleet, Fleet)
             assert _public(fleet) == FLEET, type(fleet).__name__
             assert isinstance(fleet.clock, Clock)
-            assert _public(fleet.clock) == _protocol_members(Clock)
+            assert _public(fleet.clock) == CLOCK
+        assert (ideal.clock.dt, sim.clock.dt, mav.clock.dt) == (0.01, pytest.approx(1 / 240), 0.0)
         assert not any(hasattr(f, "truth") for f in (ideal, sim, mav))
         assert truth is not None
     finally:
