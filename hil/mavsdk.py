@@ -320,9 +320,6 @@ class _Vehicle:
             self.position_ned = np.array([pv.position.north_m, pv.position.east_m, pv.position.down_m])
             self._heard()
 
-        def on_att(_q, _ud) -> None:
-            self._heard()
-
         def on_armed(armed, _ud) -> None:
             self.armed = bool(armed)
             self._heard()
@@ -339,7 +336,6 @@ class _Vehicle:
                                   and h.is_local_position_ok and h.is_armable)
 
         t.subscribe_position_velocity_ned(on_pv)
-        t.subscribe_attitude_quaternion(on_att)
         t.subscribe_armed(on_armed)
         t.subscribe_in_air(on_in_air)
         t.subscribe_flight_mode(on_mode)

@@ -112,6 +112,8 @@ def test_same_experiment_through_mavsdk_simulation_and_ideal_backends():
     assert np.linalg.norm(final_mav - hover_mav, axis=1).max() < 0.05
     assert np.linalg.norm(final_sim - hover_sim, axis=1).max() < 0.05
     assert np.linalg.norm(final_ideal - hover_ideal, axis=1).max() < 0.01
+    print(f"final positions: MAVSDK-sim {np.linalg.norm(final_mav - final_sim, axis=1).max():.3f} m, "
+          f"MAVSDK-ideal {np.linalg.norm(final_mav - final_ideal, axis=1).max():.3f} m")
     assert np.linalg.norm(final_mav - final_sim, axis=1).max() < 0.10
     assert np.linalg.norm(final_mav - final_ideal, axis=1).max() < 0.10
 
@@ -226,6 +228,7 @@ def test_killed_vehicle_is_reported_lost_and_the_others_hold():
                     lost_at = e.time
             fleet.clock.sleep(1 / 30)
         assert lost_at is not None and lost_at - t_kill < 2.0
+        print(f"link lost reported {lost_at - t_kill:.2f} s after the vehicle died")
         st = fleet.status()
         assert st[2].link == LinkState.LOST and not st[2].healthy
         wait_until(fleet, lambda: all(fleet.status()[i].mode == "hold" for i in (0, 1, 3)), 2.0, "others hold")
