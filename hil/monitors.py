@@ -74,8 +74,8 @@ class MonitorConfig:
     stale_hold_s: float = field(default=0.5, metadata=spec(gt=0.0, le=600.0, unit="s"))
     stale_land_s: float = field(default=2.0, metadata=spec(gt=0.0, le=600.0, unit="s"))
     confirm_samples: int = field(default=2, metadata=spec(
-        ge=1, le=100, doc="consecutive checks with a new sample that confirm a geofence exit or a hard "
-            "separation"))
+        ge=1, le=100,
+        doc="consecutive checks with a new sample confirming a geofence exit or hard separation"))
 
     def __post_init__(self) -> None:
         if not self.hard_limit_m < self.rcol_m:
@@ -213,7 +213,8 @@ class SafetyMonitor:
         """Vehicles the monitor has told to land."""
         return tuple(self.names[i] for i in np.flatnonzero(self._landed))
 
-    def check(self, t: float, poses: PoseSnapshot, active: np.ndarray | None = None) -> MonitorVerdict:
+    def check(self, t: float, poses: PoseSnapshot,
+              active: np.ndarray | None = None) -> MonitorVerdict:
         """Check the snapshot ``poses`` at fleet time ``t`` (s); ``active`` (N,) bool marks the
         vehicles to watch (default: all)."""
         n = len(self.names)
@@ -250,7 +251,8 @@ class SafetyMonitor:
             self._grounded = True
         stop = stop or self._grounded
         for ev in events:
-            log.warning("safety monitor at %.3f s: %s %s %s", ev.time, ev.vehicle, ev.kind, ev.detail)
+            log.warning("safety monitor at %.3f s: %s %s %s",
+                        ev.time, ev.vehicle, ev.kind, ev.detail)
         return MonitorVerdict(
             tuple(events), self._pick(hold), self._pick(land), self._pick(resume), stop)
 
@@ -272,8 +274,9 @@ class SafetyMonitor:
         self._t_good[good] = capture[good]
         for i in np.flatnonzero(bad & ~self._invalid & active):
             events.append(SafetyEvent(t, self.names[i], "pose_invalid",
-                                      f"motion-capture pose is not finite: {positions[i].tolist()}; "
-                                      "ignored (the vehicle ages as if occluded)",
+                                      f"motion-capture pose is not finite: "
+                                      f"{positions[i].tolist()}; ignored (the vehicle ages as "
+                                      "if occluded)",
                                       {"position": [float(v) for v in positions[i]]}))
         self._invalid = (self._invalid | (bad & active)) & ~good
         return good
@@ -320,7 +323,8 @@ class SafetyMonitor:
                 f"at {np.round(p[i], 3).tolist()} m, outside the room "
                 f"{self.config.geofence_lo_m}..{self.config.geofence_hi_m} m "
                 f"+ {self.config.geofence_margin_m} m: land",
-                {"position": [float(v) for v in p[i]], "lo": self._lo.tolist(), "hi": self._hi.tolist()}))
+                {"position": [float(v) for v in p[i]], "lo": self._lo.tolist(),
+                 "hi": self._hi.tolist()}))
         land |= fire
         self._fence_out = (self._fence_out | fire) & outside
 
@@ -359,14 +363,16 @@ class SafetyMonitor:
         self._hard_fired = np.sort(key[(fired_before & keep) | fire])
         act = land if c.separation_action == "land" else hold
         for k in np.flatnonzero(fire):
-            events.append(self._pair_event(t, pi[k], pj[k], d[k], "separation_hard", c.hard_limit_m))
+            events.append(self._pair_event(t, pi[k], pj[k], d[k], "separation_hard",
+                                           c.hard_limit_m))
             for i in (pi[k], pj[k]):
                 if c.separation_action == "land" or self._hold_why[i] == 0:
                     act[i] = True
                 if c.separation_action == "hold":
                     self._hold_why[i] |= _HOLD_SEPARATION
 
-    def _pair_event(self, t: float, i: int, j: int, d: float, kind: str, limit: float) -> SafetyEvent:
+    def _pair_event(self, t: float, i: int, j: int, d: float, kind: str,
+                    limit: float) -> SafetyEvent:
         a, b = self.names[i], self.names[j]
         if kind == "separation":
             detail = f"{a} and {b} {d:.3f} m apart (< Rcol {limit} m)"

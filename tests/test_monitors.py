@@ -361,8 +361,9 @@ def test_emergency_stop_press_count():
 
 # ---------------------------------------------------------------------------- configuration
 def test_config_from_toml_table_and_its_errors():
-    cfg = from_table(MonitorConfig, {"rcol_m": 0.5, "hard_limit_m": 0.3, "separation_action": "land",
-                                     "geofence_margin_m": 0.2}, "exp.toml", "monitor")
+    table = {"rcol_m": 0.5, "hard_limit_m": 0.3, "separation_action": "land",
+             "geofence_margin_m": 0.2}
+    cfg = from_table(MonitorConfig, table, "exp.toml", "monitor")
     assert (cfg.rcol_m, cfg.hard_limit_m, cfg.separation_action) == (0.5, 0.3, "land")
     bad = [
         ({"rcol_m": 0.3, "hard_limit_m": 0.3}, "monitor", "hard_limit_m"),
@@ -375,7 +376,8 @@ def test_config_from_toml_table_and_its_errors():
     for table, key, words in bad:
         with pytest.raises(ConfigError) as info:
             from_table(MonitorConfig, table, "exp.toml", "monitor")
-        assert info.value.source == "exp.toml" and info.value.key == key and words in str(info.value)
+        assert info.value.source == "exp.toml" and info.value.key == key
+        assert words in str(info.value)
 
 
 def test_for_room():
@@ -385,7 +387,8 @@ def test_for_room():
 
 def test_shapes_are_checked():
     mon = SafetyMonitor(MonitorConfig(), ("a", "b"))
-    snap = PoseSnapshot(np.zeros((3, 3)), np.zeros((3, 4)), np.zeros(3), np.zeros(3), np.ones(3, bool))
+    snap = PoseSnapshot(np.zeros((3, 3)), np.zeros((3, 4)), np.zeros(3), np.zeros(3),
+                        np.ones(3, bool))
     with pytest.raises(ValueError, match=r"\(2, 3\)"):
         mon.check(0.0, snap, np.ones(2, bool))
     with pytest.raises(ValueError, match="unique"):
@@ -430,8 +433,9 @@ def test_no_event_when_apart_inside_and_fresh(scene):
     ages = rng.uniform(0.0, cfg.stale_hold_s * 0.99, n)
     for k in range(5):
         t = 1.0 + k * TICK_S
-        snap = PoseSnapshot(positions + rng.normal(0, 1e-4, positions.shape), np.tile([0, 0, 0, 1.0], (n, 1)),
-                            t - ages, t - ages * 0.5, np.ones(n, bool))
+        snap = PoseSnapshot(positions + rng.normal(0, 1e-4, positions.shape),
+                            np.tile([0, 0, 0, 1.0], (n, 1)), t - ages, t - ages * 0.5,
+                            np.ones(n, bool))
         v = mon.check(t, snap, rng.random(n) < 0.9)
         assert v.quiet, v.events[:3]
 
