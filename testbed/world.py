@@ -104,6 +104,8 @@ class WorldConfig:
     contact_release_s: float = field(default=0.05, metadata=spec(ge=0.0, le=5.0, unit="s"))
     solver_iterations: int = field(default=50, metadata=spec(ge=1, le=1000))
     friction: float = field(default=0.6, metadata=spec(ge=0.0, le=5.0))
+    # Truth history every k physics steps (0 = off). A record is 104 bytes per vehicle: 200
+    # vehicles at 240 Hz keep 5 MB per simulated second, so long big runs should use 0 or k > 1.
     history_every: int = field(default=1, metadata=spec(ge=0, le=10000,
                                doc="truth history every k physics steps (0 = off)"))
 
