@@ -5,7 +5,9 @@ reads and says what to do about it, as a :class:`MonitorVerdict` (events to repo
 hold, vehicles to land, whether to stop the run). It commands nothing itself: the run loop acts
 on the verdict, so the rules are pure and testable without a fleet.
 
-The rules, over the vehicles the caller marks ``active`` (the others are ignored):
+The rules, over the vehicles the caller marks ``active`` (the others are ignored, except those
+the monitor itself has told to hold: they are still in the air, so they stay watched, and a
+held vehicle whose poses stay away is landed even if the caller has taken it out of ``active``):
 
 - separation: two vehicles closer than ``rcol_m`` raise a ``"separation"`` event, once per
   episode (re-armed when they are farther than ``rcol_m + hysteresis_m`` again); closer than
@@ -221,6 +223,7 @@ class SafetyMonitor:
         active = np.ones(n, dtype=bool) if active is None else np.asarray(active, dtype=bool)
         if active.shape != (n,):
             raise ValueError(f"active must be ({n},), got {active.shape}")
+        active = active | ((self._hold_why > 0) & ~self._landed)  # held: still in the air
         positions = np.asarray(poses.positions, dtype=float)
         if positions.shape != (n, 3):
             raise ValueError(f"poses.positions must be ({n}, 3), got {positions.shape}")

@@ -273,6 +273,24 @@ def test_vehicle_whose_poses_stop_is_held_then_landed_and_the_rest_carry_on():
     assert not any(v.stop for _, v in verdicts)
 
 
+def test_held_vehicle_is_still_landed_when_the_caller_takes_it_out_of_active():
+    # a run loop that stops guiding a vehicle once it is held: the monitor keeps watching it
+    cfg = MonitorConfig(stale_hold_s=0.5, stale_land_s=2.0)
+    cam = vicon_config(blackouts=(ViconBlackout("cf2", 1.0, 100.0),))
+    mon = SafetyMonitor(cfg, NAMES4)
+    guided = np.ones(4, dtype=bool)
+
+    def active(t):
+        guided[[NAMES4.index(nm) for nm in mon.held]] = False
+        return guided.copy()
+
+    verdicts = fly(hover4, NAMES4, 3.2, mon, vicon=cam, active=active)
+    kinds = [(ev.kind, ev.vehicle) for _, v in verdicts for ev in v.events]
+    assert kinds == [("stale_hold", "cf2"), ("stale_land", "cf2")]
+    t_land = first_tick(verdicts, lambda v: bool(v.land))
+    assert abs(t_land - (0.99 + 2.0)) <= TICK_S and mon.landed == ("cf2",) and mon.held == ()
+
+
 def test_held_vehicle_whose_poses_come_back_is_released():
     cfg = MonitorConfig(stale_hold_s=0.5, stale_land_s=2.0)
     cam = vicon_config(blackouts=(ViconBlackout("cf3", 1.0, 2.0),))
