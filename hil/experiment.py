@@ -80,6 +80,7 @@ class RunLog:
     safety_events: list[dict] = field(default_factory=list)
     replans: list[dict] = field(default_factory=list)  # time, agent 0 position and plan
     missed_deadlines: int = 0
+    first_plan_bar_clearance: float = float("inf")  # m, first plan's closest approach to a bar
     replan_count: int = 0
     replan_wall_s: list[float] = field(default_factory=list)
     _iteration_min: np.ndarray | None = None
@@ -162,8 +163,9 @@ class _Run:
         m = exp.safety_margin_m
         self.plan_settings = replace(exp.planner, rcol=exp.planner.rcol + m,
                                      obstacle_radius=exp.planner.obstacle_radius + m)
-        self.mpc = MpcScp(self.plan_settings, exp.mpc)
+        self.mpc = MpcScp(self.plan_settings, exp.mpc, len(self.names))
         self.monitor = SafetyMonitor(exp.monitor, self.names, emergency)
+        self.monitoring = False
 
     # ------------------------------------------------------------------ ticking
     def _read(self) -> None:
@@ -173,7 +175,9 @@ class _Run:
             self.rec.record_mocap(snap)
         for ev in self.fleet.events():
             self._event(ev)
-        self._act(self.monitor.check(self.clock.now(), snap, self.active))
+        self.monitoring = self.monitoring or bool(np.all(snap.valid))
+        if self.monitoring:  # from the first pose of every vehicle on (before: pre-flight waits)
+            self._act(self.monitor.check(self.clock.now(), snap, self.active))
 
     def _act(self, verdict: MonitorVerdict) -> None:
         """Carry out the safety monitor's verdict: report, hold, land, or stop the run."""
@@ -281,6 +285,11 @@ class _Run:
             for i, tr in enumerate(trajs):
                 if self.active[i]:
                     self.rec.record_plan(t, self.names[i], tr)
+        if not self.log.replans and len(self.exp.bars_xy):
+            pts = np.concatenate([tr.sample(np.linspace(tr.times[0], tr.times[-1], 200))[0]
+                                  for tr in trajs])
+            d = np.linalg.norm(pts[:, None, :2] - self.exp.bars_xy[None], axis=-1)
+            self.log.first_plan_bar_clearance = float(d.min())
         self.log.replans.append({
             "time": t,
             "position": self.mocap.p[0].copy(),
@@ -302,13 +311,14 @@ class _Run:
         tol = self.exp.vehicles.goal_tolerance_m
         return [Target.point(g, tol) for g in goals]
 
-    def _replan(self, t: float, targets: list) -> None:
+    def _replan(self, t: float, targets: list, final_time: float) -> None:
         state = self.mocap.state(t)
-        trajs, events = self.mpc.replan(t, state, targets, self.exp.bars_xy, active=self.active)
+        step = self.mpc.replan(t, state, targets, self.exp.bars_xy, final_time=final_time,
+                               active=self.active)
         self.log.replan_count += 1
-        self._note_events(events)
-        self.trajectories = trajs
-        self._record_plans(t, trajs)
+        self._note_events(step.events)
+        self.trajectories = list(step.trajectories)
+        self._record_plans(t, self.trajectories)
 
     # ------------------------------------------------------------------ phases
     def prepare(self) -> None:
@@ -354,10 +364,11 @@ class _Run:
     def fly_mpc(self) -> None:
         goals = np.array(self.exp.vehicles.goals_m, dtype=float)
         targets = self._targets_points(goals)
-        self._replan(self.clock.now(), targets)
         duration = self.exp.planner.steps * self.exp.planner.dt
-        self._fly(duration + self.exp.settle_s, lambda t: self._replan(t, targets),
-                  self.exp.mpc.replan_period_s, "mpc-scp")
+        final = self.clock.now() + duration
+        self._replan(self.clock.now(), targets, final)
+        self._fly(duration + self.exp.settle_s, lambda t: self._replan(t, targets, final),
+                  self.exp.mpc.replan_period, "mpc-scp")
         self.log.iteration_end(self.clock.now())
 
     def fly_psg(self) -> None:
@@ -385,9 +396,10 @@ class _Run:
             if self.rec is not None:
                 self.rec.record_psg(t, it, xi, current, targets)
             boxes = self._bin_targets(grid, current, targets)
-            self._replan(t, boxes)
-            self._fly(duration + self.exp.settle_s, lambda tt: self._replan(tt, boxes),
-                      self.exp.mpc.replan_period_s, f"PSG iteration {it}/{psg.iterations}")
+            final = t + duration
+            self._replan(t, boxes, final)
+            self._fly(duration + self.exp.settle_s, lambda tt: self._replan(tt, boxes, final),
+                      self.exp.mpc.replan_period, f"PSG iteration {it}/{psg.iterations}")
             end_bins = grid.bin_of(self.mocap.p[idx])
             counts = np.bincount(end_bins[end_bins >= 0], minlength=grid.n_bins)
             self.log.bin_counts.append(counts)

@@ -76,6 +76,9 @@ def test_b_mpc_scp_one_bar_on_the_simulated_lab(runs):
     assert r["min_bar_clearance_m"] >= 0.500
     assert max(r["goal_errors_m"]) < 0.10
     assert r["replans"] >= 10
+    # The bar is not sensed at first: the first plan goes through its 500 mm disc; the flown,
+    # re-planned trajectory never does (Fig. 8).
+    assert r["first_plan_bar_clearance_m"] < 0.5
     assert (out / "replans.png").read_bytes().startswith(PNG_MAGIC)
 
 
