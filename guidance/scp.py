@@ -80,6 +80,7 @@ __all__ = [
     "obstacle_arrays",
     "plan",
     "solve_agent",
+    "others_from",
     "AgentProblem",
 ]
 
@@ -388,6 +389,36 @@ class _Others:
     label: np.ndarray
 
 
+def others_from(
+    prob: AgentProblem,
+    t0: float,
+    trajectories: Sequence[Trajectory] = (),
+    bars_xy: np.ndarray | None = None,
+    bars_r: np.ndarray | None = None,
+) -> _Others:
+    """What one agent must avoid on ``prob``'s grid starting at ``t0``: the given agents'
+    trajectories (radius ``rcol``) and the bars (axes (M, 2), radii (M,)), on every step."""
+    s = prob.settings
+    times = (t0 + prob.seg_t).reshape(-1)
+    parts = [tr.sample(times)[0].reshape(prob.S, 2, 3) for tr in trajectories]
+    pts = [np.array(parts).reshape(len(parts), prob.S, 2, 3)]
+    radius = [np.broadcast_to(s.rcol + prob.infl_agent, (len(parts), prob.S))]
+    horiz = [np.zeros(len(parts), bool)]
+    labels = [np.arange(len(parts))]
+    if bars_xy is not None and len(bars_xy):
+        bars_xy = np.asarray(bars_xy, float).reshape(-1, 2)
+        r = np.full(len(bars_xy), s.obstacle_radius) if bars_r is None else np.asarray(bars_r)
+        b = np.zeros((len(bars_xy), prob.S, 2, 3))
+        b[..., :2] = bars_xy[:, None, None, :]
+        pts.append(b)
+        radius.append(r[:, None] + prob.infl_bar[None, :])
+        horiz.append(np.ones(len(bars_xy), bool))
+        labels.append(-1 - np.arange(len(bars_xy)))
+    m = sum(x.shape[0] for x in pts)
+    return _Others(np.concatenate(pts), np.concatenate(radius).astype(float),
+                   np.concatenate(horiz), np.ones((m, prob.S), bool), np.concatenate(labels))
+
+
 def _relative(own: np.ndarray, others: _Others) -> np.ndarray:
     d = own[None] - others.pts
     if np.any(others.horizontal):
@@ -459,8 +490,11 @@ def _qp(prob: AgentProblem, p_mat: np.ndarray, q_vec: np.ndarray, g: np.ndarray,
     s = prob.settings
     opts: dict[str, Any] = {}
     if s.solver == "osqp":
-        opts = dict(eps_abs=1e-9, eps_rel=1e-9, max_iter=400000, polish=True,
-                    eps_prim_inf=1e-9, eps_dual_inf=1e-9)
+        import scipy.sparse as sp  # OSQP takes sparse matrices; convert once here
+
+        opts = dict(eps_abs=1e-7, eps_rel=1e-7, max_iter=100000, polishing=True,
+                    polish_refine_iter=10, raise_error=False)
+        p_mat, g, a = sp.csc_matrix(p_mat), sp.csc_matrix(g), sp.csc_matrix(a)
     elif s.solver == "clarabel":
         opts = dict(tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
     problem = qpsolvers.Problem(p_mat, q_vec, g, h, a, b)
