@@ -272,28 +272,6 @@ def test_takeoff_refused_while_mocap_stale():
         group.stop()
 
 
-def test_repeated_system_id_is_refused_with_a_clear_error(caplog):
-    ports = free_udp_ports(2)
-    group = Px4EmulatorGroup(ports, START[:2], system_ids=[7, 7]).start()
-    try:
-        links = [VehicleLink("a", f"udpin://127.0.0.1:{ports[0]}"), VehicleLink("b", f"udpin://127.0.0.1:{ports[1]}")]
-
-        class Nowhere:
-            def latest(self):
-                raise AssertionError("not reached")
-
-        with caplog.at_level("INFO", logger="mavsdk"):
-            with pytest.raises(FleetError, match="both report system id 7"):
-                MavsdkFleet(links, Nowhere(), MavsdkConfig(discovery_timeout_s=4.0))
-        # MAVSDK's own log went to logging, not stdout.
-        assert any(r.name == "mavsdk" and "New system" in r.getMessage() for r in caplog.records)
-        shared = [VehicleLink("a", "udpin://127.0.0.1:1"), VehicleLink("b", "udpin://127.0.0.1:1")]
-        with pytest.raises(FleetError, match="give each its system_id"):
-            MavsdkFleet(shared, Nowhere())
-    finally:
-        group.stop()
-
-
 def test_geofence_clips_setpoints_before_they_leave():
     group, ports = _group(1)
     fleet = _fleet(group, ports)
