@@ -909,11 +909,12 @@ def run_command(args: argparse.Namespace) -> int:
                              dynamics=dynamics, vicon_config=vicon, seed=args.seed, start_yaws=yaws,
                              vicon_udp=(args.host, args.vicon_port) if args.vicon_port else None)
     with group:
+        # The command's own output: where to point MAVSDK (and the VICON feed).
         for name, link, port in zip(group.names, group.links, ports):
-            log.warning("PX4 vehicle %s sysid %d -> %s:%d (MAVSDK: udpin://%s:%d)", name, link.system_id,
-                        args.host, port, args.host, port)
+            print(f"PX4 vehicle {name}: system id {link.system_id}, sends to {args.host}:{port} "
+                  f"(MAVSDK URL udpin://{args.host}:{port})", flush=True)
         if args.vicon_port:
-            log.warning("simulated VICON -> %s:%d (JSON datagrams)", args.host, args.vicon_port)
+            print(f"simulated VICON: JSON datagrams to {args.host}:{args.vicon_port}", flush=True)
         t_end = time.monotonic() + args.duration if args.duration > 0 else math.inf
         try:
             while time.monotonic() < t_end:
