@@ -12,8 +12,8 @@ keeps its map), otherwise it is forgotten as soon as it leaves the sensing radiu
 Each re-plan runs the SCP loop of :mod:`guidance.scp` (Gauss-Seidel in priority order) on the new
 grid, linearised about the previous plans where there are any, so an agent keeps the side it
 chose to pass on. The returned trajectories start at ``t``; the caller streams them until the next
-re-plan (``replan_period`` later, see :meth:`MpcScp.due`). Past the final time (an agent late
-because of tracking errors) the plan is stretched to at least ``min_duration``.
+re-plan (``replan_period`` later, see :meth:`MpcScp.due`). Once less than ``dt1`` is left before
+the final time (an agent late because of tracking errors), plans last ``min_duration``.
 """
 
 from __future__ import annotations
@@ -80,17 +80,18 @@ class MpcStep:
 
 
 def mpc_grid(t: float, final_time: float, settings: MpcSettings) -> tuple[np.ndarray, int]:
-    """Step lengths (s) from ``t`` to ``max(final_time, t + min_duration)`` and the number of
-    horizon steps (the first ones, of ``dt1``)."""
+    """Step lengths (s) from ``t`` to ``final_time`` (to ``t + min_duration`` once less than
+    ``dt1`` is left) and the number of horizon steps (the first ones, of ``dt1``)."""
     s = settings
-    span = max(final_time - t, s.min_duration)
-    n1 = min(s.horizon_steps, int(math.floor(span / s.dt1 + 1e-9)))
-    n1 = max(n1, 1)
-    if n1 * s.dt1 > span:  # span shorter than dt1: one short step
+    span = final_time - t
+    if span < s.dt1 - 1e-9:  # at or past the final time: stretch to stop safely
+        span = s.min_duration
+    n1 = min(s.horizon_steps, int(math.floor(span / s.dt1 + 1e-6)))
+    if n1 == 0:  # less than one step left: one short step
         return np.array([span]), 1
     rem = span - n1 * s.dt1
-    if rem < 1e-9:
-        return np.full(n1, s.dt1), n1
+    if rem < 1e-6:  # the horizon reaches the end (up to rounding of t)
+        return np.full(n1, span / n1), n1
     n2 = int(math.ceil(rem / s.dt2 - 1e-9))
     if rem / n2 < 0.5 * s.dt1 and n1 > 1:
         n1 -= 1  # fold a sliver into the coarse part instead of a tiny step
@@ -212,7 +213,7 @@ def execute(
             flown = list(step.trajectories)
         else:
             flown = [old.spliced(new) for old, new in zip(flown, step.trajectories)]
-        t_next = t + mpc.mpc.replan_period
+        t_next = t0 + len(steps) * mpc.mpc.replan_period  # no drift from repeated sums
         if t_next > end + 1e-9:
             break
         states = np.array([tr.state(t_next) for tr in step.trajectories])
