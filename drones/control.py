@@ -12,7 +12,9 @@ it in its ``[controller]`` table, see :func:`load_controller`).
 Safety limits a real autopilot applies are here too: position and velocity errors are clipped
 (a far setpoint gives a bounded acceleration, not a flip), tilt is limited, the collective thrust
 stays between a floor (to keep attitude authority) and the rotors' maximum, and the integrator is
-clamped and only runs where the caller says (in the air) and near the setpoint (``integral_zone_m``).
+clamped and only runs where the caller says (in the air), near the setpoint (``integral_zone_m``) and
+near steady flight (``integral_speed_m_s``): it trims a constant error (a wrong mass, drag) and
+does not wind up during a manoeuvre.
 
 The rate at which :meth:`Controller.update` runs is the caller's choice (``dt`` is passed in);
 see :mod:`drones.onboard` for the relation to the physics rate.
@@ -44,9 +46,12 @@ class ControllerConfig:
     altitude_wn_rad_s: float = field(default=3.0, metadata=spec(gt=0.0, le=20.0, unit="rad/s"))
     altitude_zeta: float = field(default=1.0, metadata=spec(gt=0.0, le=5.0))
     integral_gain: float = field(
-        default=0.5, metadata=spec(ge=0.0, le=50.0, unit="1/s^3", doc="acceleration per m s of error"))
+        default=3.0, metadata=spec(ge=0.0, le=50.0, unit="1/s^3", doc="acceleration per m s of error"))
     integral_zone_m: float = field(
-        default=0.1, metadata=spec(gt=0.0, le=10.0, unit="m", doc="integrate only within this error"))
+        default=0.3, metadata=spec(gt=0.0, le=10.0, unit="m", doc="integrate only within this error"))
+    integral_speed_m_s: float = field(
+        default=0.2, metadata=spec(gt=0.0, le=10.0, unit="m/s",
+                                   doc="integrate only while the velocity error is below this"))
     integral_limit_m_s2: float = field(default=1.5, metadata=spec(ge=0.0, le=20.0, unit="m/s^2"))
     attitude_wn_rad_s: float = field(default=18.0, metadata=spec(gt=0.0, le=200.0, unit="rad/s"))
     attitude_zeta: float = field(default=0.8, metadata=spec(gt=0.0, le=5.0))
@@ -146,6 +151,7 @@ class Controller:
             # Conditional integration (anti-windup): only near the setpoint, so a large step does
             # not wind the integrator up into a slow overshoot.
             near = np.abs(e_p) < c.integral_zone_m
+            near &= np.abs(e_v) < c.integral_speed_m_s  # steady: a sag, not a manoeuvre
             near &= integrate[:, None]
             self.integral += (c.integral_gain * dt) * (e_p * near)
             lim = c.integral_limit_m_s2

@@ -379,7 +379,7 @@ class Onboard:
                 v_d[landing, 2] = -self.config.land_speed_m_s
                 weight = np.ones((self.n, 3))
                 weight[landing, 2] = 0.0
-            integrate = flying & ~landing & ~tk
+            integrate = flying & ~landing  # take-off too: a heavy vehicle must reach its altitude
             self.controller.reset_integral(~flying)
         thrusts = self.controller.update(
             est.position, est.velocity, est.rotation, est.rates, p_d, v_d, a_d, yaw_d, dt,

@@ -44,12 +44,14 @@ the same seed and the same calls reproduce a run bit for bit.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
 
+from drones.config import spec
 from drones.control import ControllerConfig, load_controller
 from drones.estimator import EstimatorConfig
 from drones.imu import Imu, ImuConfig
@@ -77,6 +79,9 @@ class LabConfig:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     onboard: OnboardConfig = field(default_factory=OnboardConfig)
     controller: ControllerConfig | None = None  # None: the vehicle file's [controller] tuning
+    # The autopilot's idea of the vehicle's mass over the true one (a heavier battery, a camera
+    # mount: real vehicles never match their parameter file). The integrator takes up the error.
+    onboard_mass_scale: float = field(default=1.0, metadata=spec(ge=0.5, le=1.5))
     cameras: tuple[CameraConfig, ...] = ()
 
 
@@ -131,7 +136,10 @@ class Lab:
         self.model = self.world.model
         dt = self.world.dt
         controller = c.controller or load_controller(self.model.name)
-        self.onboard = Onboard(self.model, self.n, dt, controller, c.estimator, c.onboard)
+        believed = self.model
+        if c.onboard_mass_scale != 1.0:
+            believed = dataclasses.replace(self.model, mass_kg=self.model.mass_kg * c.onboard_mass_scale)
+        self.onboard = Onboard(believed, self.n, dt, controller, c.estimator, c.onboard)
         self.imu = Imu(self.n, dt, c.imu, r_imu)
         self.vicon = Vicon(c.vicon, self.n, r_vicon, names=self.names)
         self.radio = RadioLink(c.radio, self.n, r_radio, names=self.names)

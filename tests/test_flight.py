@@ -128,3 +128,23 @@ def test_tracks_scp_plan_of_experiment_a_within_paper_bounds():
     assert lab.truth.min_separation_m > 0.35 - 2 * err.max()
     assert np.allclose(h.positions[-1, :, :2], -corners, atol=0.05)
     lab.close()
+
+
+def test_hover_with_a_wrong_mass_in_the_autopilot_is_trimmed_by_the_integrator():
+    """The autopilot believes the vehicle 12 % lighter than it is (a bigger battery)."""
+    vicon = ViconConfig(latency_s=0.010, dropout_probability=0.0, occlusion_rate_hz=0.0)
+    world = WorldConfig(vehicles=(VehicleStart("v0", (0.0, 0.0, 0.0)),))
+    lab = Lab(LabConfig(world=world, vicon=vicon, onboard_mass_scale=0.88), seed=3)
+    _take_off(lab, 1.0)
+    target = np.array([[0.0, 0.0, 1.0 + lab.model.rest_height_m]])
+    hold = lambda t: (target, np.zeros((1, 3)), np.zeros((1, 3)))  # noqa: E731
+    _stream(lab, lab.time + 6.0, hold)
+    t0 = lab.time
+    _stream(lab, t0 + 4.0, hold)
+    h = lab.truth.history()
+    z_err = np.abs(h.positions[h.times >= t0, 0, 2] - target[0, 2])
+    print(f"hover with 12 % mass error: max altitude error {z_err.max() * 1000:.1f} mm")
+    assert z_err.max() < 0.02
+    # without the integrator the sag would be g * 0.12 / 0.88 / kp = 0.15 m
+    assert lab.onboard.controller.integral[0, 2] > 0.9
+    lab.close()
