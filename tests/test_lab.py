@@ -232,3 +232,33 @@ def test_cameras_render_at_their_rate_with_vehicles_in_the_mask():
     now = lab.capture()
     assert now.time == pytest.approx(lab.time) and now.rgb.shape == (120, 160, 3)
     lab.close()
+
+
+def test_lab_configuration_from_a_toml_table_with_errors_naming_the_key():
+    import tomllib
+
+    from drones.config import ConfigError, from_table
+
+    text = """
+    onboard_mass_scale = 1.0
+    [world]
+    vehicle = "crazyflie2"
+    vehicles = [{ name = "cf1", position_m = [0.0, 0.0, 0.0] }]
+    bars = [{ position_m = [1.0, 1.0], radius_m = 0.03 }]
+    [vicon]
+    latency_s = 0.01
+    [radio]
+    loss_probability = 0.01
+    [controller]
+    max_tilt_deg = 20.0
+    """
+    cfg = from_table(LabConfig, tomllib.loads(text), "exp.toml", "lab")
+    assert cfg.controller.max_tilt_deg == 20.0 and cfg.world.vehicle == "crazyflie2"
+    lab = Lab(cfg, seed=0)
+    assert lab.names == ("cf1",) and lab.model.name == "crazyflie2"
+    lab.close()
+    bad = tomllib.loads(text.replace("max_tilt_deg = 20.0", "max_tilt_deg = 95.0"))
+    with pytest.raises(ConfigError, match=r"exp.toml: lab.controller.max_tilt_deg: .*< 90"):
+        from_table(LabConfig, bad, "exp.toml", "lab")
+    with pytest.raises(ConfigError, match=r"lab.onboard_mass_scale"):
+        from_table(LabConfig, {"onboard_mass_scale": 3.0}, "exp.toml", "lab")
