@@ -33,7 +33,9 @@ Data flow of one :meth:`Lab.step` at time ``t`` (the state after the previous st
    the onboard estimator.
 3. Each vehicle's IMU is sampled from the true motion; the onboard software (estimator, modes,
    controller, mixer; :class:`drones.onboard.Onboard`) produces rotor-speed commands.
-4. The world advances one physics step with them; cameras that are due render.
+4. The world advances one physics step with them.
+
+Cameras that are due render first, showing the state at ``t``, stamped ``t``.
 
 Commands (arm, take-off, land, hold, kill) are acknowledged MAVLink commands on a real vehicle,
 retried until answered; here they act at once and return the vehicle's answer. Only the setpoint
@@ -178,6 +180,10 @@ class Lab:
         """One physics step (see the module docstring)."""
         world, onboard = self.world, self.onboard
         t = world.time
+        for cam in self.cameras:  # the frame shows the state at t, stamped t
+            frame = cam.capture_if_due(t)
+            if frame is not None:
+                self._frames.append(frame)
         vicon = self.vicon
         if vicon.due(t):
             vicon.update(t, world.positions, world.quaternions)
@@ -195,10 +201,6 @@ class Lab:
         gyro, accel = self.imu.measure(world.rotations, world.angular_velocities, world.accelerations)
         commands = onboard.step(t, gyro, accel)
         world.step(commands, onboard.armed)
-        for cam in self.cameras:
-            frame = cam.capture_if_due(world.time)
-            if frame is not None:
-                self._frames.append(frame)
 
     def advance_to(self, t: float) -> None:
         """Step until ``time >= t`` (within half a step)."""

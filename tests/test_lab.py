@@ -226,7 +226,7 @@ def test_cameras_render_at_their_rate_with_vehicles_in_the_mask():
     lab = Lab(LabConfig(world=w, vicon=ViconConfig(**QUIET_VICON), cameras=(cam,)), seed=0)
     lab.advance_to(1.2)
     frames = lab.frames()
-    assert [round(f.time, 3) for f in frames] == [0.004, 0.5, 1.0]
+    assert [round(f.time, 3) for f in frames] == [0.0, 0.5, 1.0]
     ids = lab.body_ids
     assert frames[-1].mask(ids["a"]).sum() > 10 and frames[-1].mask(ids["b"]).sum() > 10
     now = lab.capture()
