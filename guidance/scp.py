@@ -864,6 +864,75 @@ def _scp_loop(
             np.concatenate(labels),
         )
 
+    def run_inner(j: int, x0: np.ndarray, oth: _Others | None, start_pts: np.ndarray):
+        """Inner SCP iterations of agent j against the (fixed) plans of the agents it avoids."""
+        nonlocal solves
+        out, change = None, 0.0
+        for _it in range(s.max_iters):
+            if oth is None:
+                break
+            out = solve_agent(prob, x0, lo[j], hi[j], oth, nominal[j], agent=j, t0=t0,
+                              init=u_all[j].reshape(-1),
+                              previous=None if previous is None else previous[j],
+                              norm_steps=norm_steps[j])
+            if out.norm_steps is not None:
+                norm_steps[j] = out.norm_steps
+            last_rows[j] = (None if out.normals is None
+                            else (out.normals, out.selected, oth.label))
+            solves += out.solves
+            agent_solves[j] += out.solves
+            agent_iters[j] += 1
+            new_pts = prob.points(x0, out.u)
+            change = float(np.max(np.abs(new_pts - pts[j])))
+            u_all[j] = out.u
+            pts[j] = new_pts
+            nominal[j] = new_pts
+            boxes[j] = region(new_pts)
+            grown = others_of(j, boxes[j], 0.0)
+            if grown is not None and not np.all(np.isin(grown.label, oth.label)):
+                # The plan moved next to agents or bars the QP did not see: add them.
+                oth = others_of(j, region(new_pts, start_pts), s.avoid_margin)
+                continue
+            if change <= s.eps:
+                break  # converged, or stuck in a conflict (slack): the caller decides
+        return out, change, oth
+
+    def rescue(j: int, x0: np.ndarray, oth: _Others, start_pts: np.ndarray,
+               out: _AgentOutcome, change: float):
+        """Stuck with slack (e.g. squeezed between two agents): restart the inner iterations
+        from nominals bent sideways around the conflict, keep the first one without slack."""
+        ev = next(e for e in out.events if e.kind == "collision_slack")
+        t_c = ev.time - t0
+        best = (ev.amount, out, change, oth, u_all[j].copy(), pts[j].copy())
+        base = pts[j].copy()
+        vel = base[:, 1] - base[:, 0]
+        k_c = int(np.clip(np.searchsorted(prob.seg_t[:, 0], t_c), 0, prob.S - 1))
+        heading = vel[max(k_c - 2, 0):k_c + 3, :2].sum(axis=0)
+        if np.linalg.norm(heading) < 1e-9:
+            heading = np.array([1.0, 0.0])
+        side = np.array([heading[1], -heading[0]]) / np.linalg.norm(heading)
+        width = max(1.0, 4.0 * float(prob.pred.dts.max()))
+        bump = np.exp(-(((prob.seg_t - t_c) / width) ** 2))[..., None]
+        for amp in (1.0, -1.0, 2.0, -2.0):
+            trial = base.copy()
+            trial[..., :2] += amp * (s.rcol + s.avoid_margin * 0.5) * bump * side
+            nominal[j] = trial
+            o2, c2, oth2 = run_inner(j, x0, oth, start_pts)
+            if oth2 is None or o2 is None:
+                continue
+            slack_now = max((e.amount for e in o2.events if e.kind == "collision_slack"),
+                            default=0.0)
+            if not o2.slack:
+                return o2, c2, oth2
+            if slack_now < best[0]:
+                best = (slack_now, o2, c2, oth2, u_all[j].copy(), pts[j].copy())
+        _, out, change, oth, u_best, p_best = best
+        u_all[j] = u_best
+        pts[j] = p_best
+        nominal[j] = p_best.copy()
+        boxes[j] = region(p_best)
+        return out, change, oth
+
     dirty = active.copy()
     sweeps = 0
     converged = False
@@ -889,34 +958,10 @@ def _scp_loop(
             x0 = x0s[j]
             start_pts = pts[j].copy()
             oth = others_of(j, region(pts[j], nominal[j]), s.avoid_margin)
-            # Inner SCP iterations of agent j against the (fixed) plans of the agents it avoids.
-            for _it in range(s.max_iters):
-                if oth is None:
-                    break
-                out = solve_agent(prob, x0, lo[j], hi[j], oth, nominal[j], agent=j, t0=t0,
-                                  init=u_all[j].reshape(-1),
-                                  previous=None if previous is None else previous[j],
-                                  norm_steps=norm_steps[j])
-                if out.norm_steps is not None:
-                    norm_steps[j] = out.norm_steps
-                last_rows[j] = (None if out.normals is None
-                                else (out.normals, out.selected, oth.label))
-                solves += out.solves
-                agent_solves[j] += out.solves
-                agent_iters[j] += 1
-                new_pts = prob.points(x0, out.u)
-                change = float(np.max(np.abs(new_pts - pts[j])))
-                u_all[j] = out.u
-                pts[j] = new_pts
-                nominal[j] = new_pts
-                boxes[j] = region(new_pts)
-                grown = others_of(j, boxes[j], 0.0)
-                if grown is not None and not np.all(np.isin(grown.label, oth.label)):
-                    # The plan moved next to agents or bars the QP did not see: add them.
-                    oth = others_of(j, region(new_pts, start_pts), s.avoid_margin)
-                    continue
-                if change <= s.eps and not out.slack:
-                    break
+            out, change, oth = run_inner(j, x0, oth, start_pts)
+            if oth is not None and out.slack and any(e.kind == "collision_slack"
+                                                     for e in out.events):
+                out, change, oth = rescue(j, x0, oth, start_pts, out, change)
             if oth is None:
                 dirty[j] = False
                 continue
