@@ -122,10 +122,11 @@ def _convert(value: Any, tp: Any, meta: dict[str, Any], source: str, key: str) -
         args = get_args(tp)
         if value is None and type(None) in args:
             return None
+        candidates = [a for a in args if a is not type(None)]
+        if len(candidates) == 1:  # Optional[X]: X's own error, with its own dotted key
+            return _convert(value, candidates[0], meta, source, key)
         errors = []
-        for arg in args:
-            if arg is type(None):
-                continue
+        for arg in candidates:
             try:
                 return _convert(value, arg, meta, source, key)
             except ConfigError as exc:

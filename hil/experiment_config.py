@@ -107,7 +107,7 @@ class FormationChange:
     """From PSG iteration ``iteration`` on (1-based), the desired formation is ``formation``."""
 
     iteration: int = field(metadata=spec(ge=1, le=1_000_000))
-    formation: str = ""
+    formation: str
 
 
 @dataclass(frozen=True)
@@ -191,15 +191,19 @@ class Experiment:
         lo, hi = np.array(self.room.lo_m), np.array(self.room.hi_m)
         for i, bar in enumerate(self.bars):
             if not (lo[0] < bar.position_m[0] < hi[0] and lo[1] < bar.position_m[1] < hi[1]):
-                raise ValueError(f"bars[{i}] at {bar.position_m} is outside the room")
+                raise ValueError(f"bars[{i}].position_m {bar.position_m} is outside the room "
+                                 f"(room.lo_m {self.room.lo_m}, room.hi_m {self.room.hi_m})")
         if not lo[2] < self.altitude_m < hi[2]:
-            raise ValueError(f"altitude_m {self.altitude_m} is outside the room's z range")
+            raise ValueError(f"altitude_m {self.altitude_m} is outside the room's z range "
+                             f"(room.lo_m[2] {lo[2]}, room.hi_m[2] {hi[2]})")
         for i, g in enumerate(self.vehicles.goals_m):
             if not (np.all(np.array(g) > lo) and np.all(np.array(g) < hi)):
-                raise ValueError(f"vehicles.goals_m[{i}] {g} is outside the room")
+                raise ValueError(f"vehicles.goals_m[{i}] {g} is outside the room "
+                                 f"(room.lo_m {self.room.lo_m}, room.hi_m {self.room.hi_m})")
         for i, p in enumerate(self.vehicles.start_positions_m):
             if not (np.all(np.array(p[:2]) > lo[:2]) and np.all(np.array(p[:2]) < hi[:2])):
-                raise ValueError(f"vehicles.start_positions_m[{i}] {p} is outside the room")
+                raise ValueError(f"vehicles.start_positions_m[{i}] {p} is outside the room "
+                                 f"(room.lo_m {self.room.lo_m}, room.hi_m {self.room.hi_m})")
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -283,13 +287,38 @@ def load_experiment(name_or_path: str | Path, seed: int | None = None) -> Experi
             rcol_m=exp.planner.rcol,
             hard_limit_m=min(exp.monitor.hard_limit_m, 0.6 * exp.planner.rcol))
     except ValueError as exc:
-        raise ConfigError(str(path), "monitor", str(exc)) from None
+        raise ConfigError(str(path), "monitor", f"{exc} (rcol_m is planner.rcol, "
+                          f"{exp.planner.rcol!r})") from None
     object.__setattr__(exp, "monitor", monitor)
     object.__setattr__(exp, "source", str(path))
     object.__setattr__(exp, "text", path.read_text())
     if exp.psg is not None:
         _check_formations(exp)
+    _check_references(exp)
     return exp
+
+
+def _check_references(exp: Experiment) -> None:
+    """Vehicles named or indexed by fault rehearsals and damage exist; the model exists."""
+    from drones.model import vehicle_names
+
+    names, n = exp.names, exp.vehicles.count
+    if exp.vehicles.model not in vehicle_names():
+        raise ConfigError(exp.source, "vehicles.model", f"no such vehicle model "
+                          f"{exp.vehicles.model!r}; known: {', '.join(vehicle_names())}")
+    for section, items in (("vicon.blackouts", exp.vicon.blackouts),
+                           ("radio.outages", exp.radio.outages)):
+        for i, item in enumerate(items):
+            v = item.vehicle
+            if (isinstance(v, str) and v not in names) or (isinstance(v, int) and not 0 <= v < n):
+                raise ConfigError(exp.source, f"{section}[{i}].vehicle",
+                                  f"{v!r} is not a vehicle: names {', '.join(names)} or "
+                                  f"indices 0..{n - 1}")
+    for i, d in enumerate(exp.psg.damage if exp.psg is not None else ()):
+        bad = [a for a in d.agents if not 0 <= a < n]
+        if bad:
+            raise ConfigError(exp.source, f"psg.damage[{i}].agents",
+                              f"{bad} outside 0..{n - 1}")
 
 
 def _check_formations(exp: Experiment) -> None:
@@ -298,10 +327,15 @@ def _check_formations(exp: Experiment) -> None:
     for key, name in [("psg.formation", exp.psg.formation)] + [
         (f"psg.changes[{i}].formation", c.formation) for i, c in enumerate(exp.psg.changes)
     ]:
+        if not name.strip():
+            raise ConfigError(exp.source, key, "empty formation name: 'uniform' or a mask "
+                              "in data/formations/")
         try:
             formation_vector(name, exp.psg.grid)
-        except (FormationError, FileNotFoundError, ValueError) as exc:
-            raise ConfigError(exp.source, key, str(exc)) from None
+        except (FormationError, OSError, ValueError) as exc:
+            g = exp.psg.grid
+            raise ConfigError(exp.source, key, f"{exc} (psg.grid.rows {g.rows}, "
+                              f"psg.grid.cols {g.cols}, psg.grid.layers {g.layers})") from None
 
 
 def formation_vector(name: str, grid: BinGrid) -> np.ndarray:

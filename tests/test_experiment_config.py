@@ -63,7 +63,7 @@ MISTAKES = [
     (lambda t: t.replace('formation = "uniform"', 'formation = "no_such_mask"'), "psg.formation", ""),
     (lambda t: t.replace("iterations = 8", "iterations = 0"), "psg.iterations", ">= 1"),
     (lambda t: t.replace("seed = 3", "seed = -1"), "seed", ">= 0"),
-    (lambda t: t.replace("[room]", "[room]\nlo_m = [-3.0, -3.0]\n#", 1), "room.lo_m", "3 items"),
+    (lambda t: t.replace("lo_m = [-3.0, -3.0, 0.0]", "lo_m = [-3.0, -3.0]"), "room.lo_m", "3 items"),
 ]
 
 
