@@ -43,7 +43,7 @@ class Motors:
         """
         if self._alpha_dt is None or self._alpha_dt[0] != dt:
             self._alpha_dt = (dt, 1.0 - np.exp(-dt / self.model.motor_time_constant_s))
-        target = np.clip(commands, self._lo, self._hi)
+        target = np.minimum(np.maximum(commands, self._lo), self._hi)
         if powered is not None:
             target = np.where(powered[:, None], target, 0.0)
         self.speeds += self._alpha_dt[1] * (target - self.speeds)
@@ -60,8 +60,8 @@ class Motors:
 
 def thrusts_to_speeds(model: QuadrotorModel, thrusts: np.ndarray) -> np.ndarray:
     """Rotor speeds (rad/s) that give ``thrusts`` (N), clipped to the speed limits."""
-    w = np.sqrt(np.maximum(thrusts, 0.0) / model.thrust_coefficient)
-    return np.clip(w, model.rotor_speed_min_rad_s, model.rotor_speed_max_rad_s)
+    w = np.sqrt(np.maximum(thrusts, 0.0) * (1.0 / model.thrust_coefficient))
+    return np.minimum(np.maximum(w, model.rotor_speed_min_rad_s), model.rotor_speed_max_rad_s)
 
 
 class _MixerCache:

@@ -152,7 +152,7 @@ class Lab:
         n = self.n
         self._g_pos = np.full((n, 3), np.nan)
         self._g_quat = np.full((n, 4), np.nan)
-        self._g_cap = np.full(n, np.nan)
+        self._g_cap = np.full(n, -np.inf)  # -inf = never seen (NaN in poses())
         self._g_arr = np.full(n, np.nan)
         self._g_valid = np.zeros(n, dtype=bool)
         self._samples: list[ViconSamples] = []
@@ -213,7 +213,7 @@ class Lab:
             self._samples.append(s)
         # Samples are in arrival order: the last one of each vehicle is its newest.
         v = s.vehicle
-        newer = s.capture_times >= np.nan_to_num(self._g_cap[v], nan=-np.inf)
+        newer = s.capture_times >= self._g_cap[v]
         v, rows = v[newer], np.flatnonzero(newer)
         self._g_pos[v] = s.positions[rows]
         self._g_quat[v] = s.quaternions[rows]
@@ -305,8 +305,9 @@ class Lab:
     # --- what the ground sees ---
     def poses(self) -> GroundPoses:
         """Latest VICON sample of each vehicle that has arrived on the ground."""
-        return GroundPoses(self._g_pos.copy(), self._g_quat.copy(), self._g_cap.copy(),
-                           self._g_arr.copy(), self._g_valid.copy())
+        cap = np.where(self._g_valid, self._g_cap, np.nan)
+        return GroundPoses(self._g_pos.copy(), self._g_quat.copy(), cap, self._g_arr.copy(),
+                           self._g_valid.copy())
 
     def vicon_samples(self) -> ViconSamples:
         """Every VICON sample that arrived on the ground since the last call, in arrival order."""
