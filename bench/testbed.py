@@ -140,10 +140,11 @@ def onboard_speedup(n: int, steps: int = 240) -> tuple[float, float]:
     q = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
 
     def prime(ob: Onboard, m: int) -> None:
-        ob.receive_mocap(np.arange(m), np.zeros(m), np.zeros((m, 3)), q[:m])
-        ob.step(0.0, np.zeros((m, 3)), np.tile([0.0, 0.0, 9.80665], (m, 1)))
-        ob.arm()
-        ob.takeoff(1.0)
+        for k in range(-4, 1):  # a few poses make the estimator healthy, then arm and take off
+            ob.receive_mocap(np.arange(m), np.full(m, k * dt), np.zeros((m, 3)), q[:m])
+            ob.step(k * dt, np.zeros((m, 3)), np.tile([0.0, 0.0, 9.80665], (m, 1)))
+        if ob.arm() or ob.takeoff(1.0):
+            raise RuntimeError("the onboard software refused to take off")
 
     vec = Onboard(model, n, dt, ctrl)
     prime(vec, n)

@@ -170,9 +170,9 @@ class Onboard:
         for i in np.flatnonzero(sel):
             if self.mode[i] in (Mode.DISARMED, Mode.KILLED):
                 if degraded[i]:
-                    refused[i] = "no fresh motion-capture pose"
+                    refused[int(i)] = "no fresh motion-capture pose"
                 elif self.mode[i] == Mode.KILLED and speed[i] > 0.2:
-                    refused[i] = "killed and still moving"
+                    refused[int(i)] = "killed and still moving"
                 else:
                     self.mode[i] = Mode.IDLE
                     self.controller.reset_integral(np.arange(self.n) == i)
@@ -188,9 +188,9 @@ class Onboard:
         degraded = self.degraded()
         for i in np.flatnonzero(sel):
             if self.mode[i] != Mode.IDLE:
-                refused[i] = ("not armed" if not self.armed[i] else "already in the air")
+                refused[int(i)] = ("not armed" if not self.armed[i] else "already in the air")
             elif degraded[i]:
-                refused[i] = "no fresh motion-capture pose"
+                refused[int(i)] = "no fresh motion-capture pose"
             else:
                 p = self.estimator.position[i]
                 self.takeoff_target[i] = p + np.array([0.0, 0.0, altitude_m])

@@ -92,3 +92,25 @@ def test_far_setpoint_flies_within_tilt_and_acceleration_limits():
     z = h.positions[sel, 0, 2]
     assert np.abs(z - goal[0, 2]).max() < 0.1  # altitude kept while accelerating hard
     lab.close()
+
+
+def test_control_rate_is_physics_rate_over_control_every():
+    from drones.onboard import Onboard, OnboardConfig
+
+    ob = Onboard(MODEL, 2, 1 / 480, load_controller("px4_250"), config=OnboardConfig(control_every=2))
+    q = np.tile([0.0, 0.0, 0.0, 1.0], (2, 1))
+    f = np.tile([0.0, 0.0, 9.80665], (2, 1))
+    rng = np.random.default_rng(0)
+    for k in range(-4, 1):  # the estimator needs a few poses before it is healthy
+        ob.receive_mocap(np.arange(2), np.full(2, k / 480), np.zeros((2, 3)), q)
+        ob.step(k / 480, np.zeros((2, 3)), f)
+    assert ob.arm() == {} and ob.takeoff(1.0) == {}
+    cmds = []
+    for k in range(1, 41):
+        ob.receive_mocap(np.arange(2), np.full(2, k / 480), np.zeros((2, 3)), q)
+        cmds.append(ob.step(k / 480, rng.normal(0, 0.05, (2, 3)), f).copy())
+    changed = np.array([not np.array_equal(a, b) for a, b in zip(cmds, cmds[1:])])
+    # a new command every second physics step (240 Hz control on 480 Hz physics), held between
+    assert len(changed) % 2 == 1
+    assert changed[::2].all() != changed[1::2].all()  # one phase always changes ...
+    assert not changed[::2].any() or not changed[1::2].any()  # ... the other never does
