@@ -116,7 +116,7 @@ class ScpSettings:
     subsamples: int = field(default=2, metadata={"ge": 1, "le": 16,
                                                  "doc": "check points per step, minus one"})
     solver: str = field(default="daqp", metadata={"doc": "qpsolvers back end"})
-    eps: float = field(default=0.01, metadata={"gt": 0.0, "unit": "m",
+    eps: float = field(default=0.05, metadata={"gt": 0.0, "unit": "m",
                                                "doc": "SCP convergence: plan change"})
     max_iters: int = field(default=10, metadata={"ge": 1, "le": 1000,
                                                  "doc": "cap on one agent's SCP iterations"})
@@ -130,7 +130,7 @@ class ScpSettings:
                                                           "doc": "for targets given as points"})
     target_margin: float = field(default=0.1, metadata={"ge": 0.0, "unit": "m",
                                                         "doc": "keep-in margin of target boxes"})
-    avoid_margin: float = field(default=1.0, metadata={"ge": 0.0, "unit": "m",
+    avoid_margin: float = field(default=0.6, metadata={"ge": 0.0, "unit": "m",
                                                        "doc": "write half-spaces within this"})
     slack_penalty: float = field(default=1e4, metadata={"gt": 0.0,
                                                         "doc": "per metre of slack"})
@@ -483,6 +483,7 @@ class _AgentOutcome:
     normals: np.ndarray | None = None
     selected: np.ndarray | None = None
     norm_steps: tuple[np.ndarray, np.ndarray] | None = None
+    avoid_active: bool = True
 
 
 def _qp(prob: AgentProblem, p_mat: np.ndarray, q_vec: np.ndarray, g: np.ndarray, h: np.ndarray,
@@ -686,7 +687,10 @@ def solve_agent(
             continue
         steps_used = (acc_on, vel_on)
         if not soft:
-            return _AgentOutcome(u, events, solves, False, normals, sel, steps_used)
+            # No avoidance row binds: the plan is the optimum without avoidance, and certified,
+            # so it is also the optimum of the non-convex problem (no SCP iteration needed).
+            binding = bool(h_av.size) and bool(np.any(h_av - g_av @ x < 1e-7))
+            return _AgentOutcome(u, events, solves, False, normals, sel, steps_used, binding)
         sig, tau, room = slack[:t_count], slack[t_count:t_count + 3], slack[-1]
         if np.any(sig > _TOL):
             k_first = int(np.argmax(sig > _TOL))
@@ -893,7 +897,7 @@ def _scp_loop(
                 # The plan moved next to agents or bars the QP did not see: add them.
                 oth = others_of(j, region(new_pts, start_pts), s.avoid_margin)
                 continue
-            if change <= s.eps:
+            if change <= s.eps or not out.avoid_active:
                 break  # converged, or stuck in a conflict (slack): the caller decides
         return out, change, oth
 
@@ -972,7 +976,7 @@ def _scp_loop(
                 slack_agents.add(int(j))
             else:
                 slack_agents.discard(int(j))
-            dirty[j] = change > s.eps
+            dirty[j] = change > s.eps and out.avoid_active
             changed_any |= bool(np.max(np.abs(pts[j] - start_pts)) > s.eps)
         if not changed_any:
             converged = not np.any(dirty)
