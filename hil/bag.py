@@ -59,7 +59,7 @@ from rosbags.rosbag2.storage_mcap import McapReader
 from rosbags.typesys import Stores, get_typestore, get_types_from_msg
 from rosbags.typesys.store import Typestore
 
-from hil.interface import Clock, LinkState, PoseSnapshot, SafetyEvent, SetpointBatch, VehicleStatus
+from hil.interface import Clock, Fleet, LinkState, PoseSnapshot, SafetyEvent, SetpointBatch, VehicleStatus
 
 if sys.version_info >= (3, 14):  # pragma: no cover
     from compression import zstd
@@ -109,6 +109,7 @@ _INFEASIBLE = f"{PACKAGE}/msg/InfeasibleEvent"
 _STATUS = f"{PACKAGE}/msg/VehicleStatus"
 _TRUTH = f"{PACKAGE}/msg/TruthState"
 _CONTACT = f"{PACKAGE}/msg/Contact"
+_MOCAP_TIMES = f"{PACKAGE}/msg/MocapTimes"
 
 TOPIC_INFO = "/run/info"
 TOPIC_END = "/run/end"
@@ -116,6 +117,7 @@ TOPIC_PSG = "/guidance/psg"
 TOPIC_SAFETY = "/events/safety"
 TOPIC_INFEASIBLE = "/events/infeasible"
 TOPIC_CONTACTS = "/truth/contacts"
+TOPIC_MOCAP_TIMES = "/run/mocap_times"
 _VICON_RE = re.compile(r"^/vicon/([^/]+)/([^/]+)$")
 _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 _MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -315,7 +317,8 @@ class RunEnd:
 class MocapStream:
     """One motion-capture subject as logged: ``capture_times`` (header stamps) and
     ``arrival_times`` (bag log times), (M,) s fleet clock; ``positions`` (M, 3) m and
-    ``quaternions`` (M, 4) xyzw in ``frame_id``. Ordered by arrival."""
+    ``quaternions`` (M, 4) xyzw in ``frame_id``; ``seen_times`` (M,) when the run loop first saw
+    each sample (bags of this project; the arrival times otherwise). Ordered by arrival."""
 
     name: str
     topic: str
@@ -325,6 +328,7 @@ class MocapStream:
     arrival_times: np.ndarray
     positions: np.ndarray
     quaternions: np.ndarray
+    seen_times: np.ndarray | None = None  # when the run loop first saw each (our bags; else arrival)
 
 
 @dataclass(frozen=True, eq=False)
@@ -409,6 +413,7 @@ class Bag:
     skipped: dict[str, str]
     time_origin_ns: int
     complete: bool = True
+    safety_sources: list[str] = field(default_factory=list)  # per safety event: "fleet", "run" or ""
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -500,6 +505,8 @@ class BagRecorder:
         self._last_ns = self._origin
         self._last_capture_ns = [-1] * len(self._names)
         self._count = 0
+        self._watching = False
+        self._fleet_events: dict[int, SafetyEvent] = {}  # id -> event, from the watched fleet
 
         defs = load_msg_definitions()
         self._store = make_typestore(defs)
@@ -547,6 +554,7 @@ class BagRecorder:
             ) and all(hasattr(self._writer, a) for a in ("counts", "min_timestamp", "max_timestamp")) \
                 and self._writer.compression_mode != CompressionMode.MESSAGE
             self._label_cache: dict[tuple[str, ...], list[int]] = {}
+            self._times_templates: dict[int, _StampedDoubles] = {}
             self._fast_tf = _StampedDoubles(
                 self._store, _T, self._tf_msg(0, "x", np.zeros(7)), 7)
             self._fast_sp = _StampedDoubles(
@@ -663,20 +671,27 @@ class BagRecorder:
         pack, pack7 = _STAMP.pack, _D7.pack
         items = []
         written = []
+        exact: list[float] = []
+        now = self._clock.now() if self._clock is not None else None
         for i in take:
             conn, head, middle = self._tf_out[labels[i]]
             cns, ans = self._ns(caps[i], "capture time"), self._ns(arrs[i], "arrival time")
+            seen = arrs[i] if now is None else now  # the loop may see a sample before its arrival stamp
             sec, nsec = divmod(cns, _NS)
             p, q = pos[i], quat[i]
             items.append((conn, ans, head + pack(sec, nsec) + middle + pack7(p[0], p[1], p[2], q[0], q[1], q[2], q[3])))
             written.append((idx[i], cns))
+            exact += (float(idx[i]), caps[i], arrs[i], seen)
+        latest = max(it[1] for it in items)
+        items.append((self._conns[TOPIC_MOCAP_TIMES], latest,
+                      self._times_template(len(take)).pack(latest, struct.pack(f"<{len(exact)}d", *exact))))
         with self._writing():
             self._emit(items)
             last = self._last_capture_ns
             for j, cns in written:
                 if cns > last[j]:
                     last[j] = cns
-        return len(items)
+        return len(written)
 
     def record_setpoints(self, time_s: float, names: Sequence[str], batch: SetpointBatch) -> None:
         """Record the setpoints sent at ``time_s`` (fleet clock, s); ``names`` label the batch's
@@ -777,6 +792,7 @@ class BagRecorder:
                 header=_stamp(self._store, ns), vehicle=event.vehicle, kind=event.kind,
                 detail=event.detail, data_json=json.dumps(event.data or {}, default=_json_default,
                                                           sort_keys=True),
+                source=self._event_source(event),
             )
             topic, raw = TOPIC_SAFETY, self._store.serialize_cdr(msg, _SAFETY)
         elif isinstance(event, InfeasibleEvent):
@@ -872,6 +888,18 @@ class BagRecorder:
             out.append((cns, self._store.serialize_cdr(msg, _CONTACT)))
         return out
 
+    def watch(self, fleet: Fleet) -> Fleet:
+        """``fleet`` with what it reports recorded: every ``status()`` answer (``/<name>/status``)
+        and the origin of every event (``source`` "fleet" for those its ``events()`` returned,
+        "run" for the others given to :meth:`record_event`). A replay needs both to answer
+        as the fleet did. Everything else passes through unchanged."""
+        return _WatchedFleet(fleet, self)
+
+    def _event_source(self, event: SafetyEvent) -> str:
+        if id(event) in self._fleet_events:
+            return "fleet"
+        return "run" if self._watching else ""
+
     def flush(self) -> None:
         """Close the pending chunk and hand everything written so far to the OS (and the disk)."""
         with self._writing():
@@ -935,6 +963,7 @@ class BagRecorder:
         for n in self._names:
             add(f"/{n}/plan", _PLAN)
             add(f"/{n}/status", _STATUS)
+        add(TOPIC_MOCAP_TIMES, _MOCAP_TIMES)
         add(TOPIC_PSG, _PSG)
         add(TOPIC_SAFETY, _SAFETY)
         add(TOPIC_INFEASIBLE, _INFEASIBLE)
@@ -971,6 +1000,15 @@ class BagRecorder:
             velocity=ty["geometry_msgs/msg/Vector3"](*v[7:10]),
             angular_velocity=ty["geometry_msgs/msg/Vector3"](*v[10:13]),
         )
+
+    def _times_template(self, k: int) -> _StampedDoubles:
+        """The CDR template of a MocapTimes message of ``k`` samples (cached per ``k``)."""
+        tpl = self._times_templates.get(k)
+        if tpl is None:
+            msg = self._store.types[_MOCAP_TIMES](header=_stamp(self._store, 0),
+                                                  samples=np.zeros(4 * k, dtype=np.float64))
+            tpl = self._times_templates[k] = _StampedDoubles(self._store, _MOCAP_TIMES, msg, 4 * k)
+        return tpl
 
     def _check_vehicle(self, name: str) -> None:
         if name not in self._index:
@@ -1144,6 +1182,59 @@ class BagRecorder:
             prev(signum, frame)  # the owner's policy (e.g. land first, then stop)
             return
         raise SignalExit(signum)
+
+
+class _WatchedFleet:
+    """A Fleet whose ``status()`` answers and ``events()`` are noted by a recorder
+    (:meth:`BagRecorder.watch`); the same methods as every Fleet, nothing more."""
+
+    def __init__(self, fleet: Fleet, recorder: BagRecorder) -> None:
+        self._fleet = fleet
+        self._rec = recorder
+        recorder._watching = True
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return self._fleet.names
+
+    @property
+    def clock(self) -> Clock:
+        return self._fleet.clock
+
+    def poses(self) -> PoseSnapshot:
+        return self._fleet.poses()
+
+    def status(self) -> tuple[VehicleStatus, ...]:
+        st = self._fleet.status()
+        if not self._rec.closed:
+            self._rec.record_status(self._fleet.clock.now(), st)
+        return st
+
+    def arm(self) -> None:
+        self._fleet.arm()
+
+    def takeoff(self, altitude_m: float) -> None:
+        self._fleet.takeoff(altitude_m)
+
+    def send_setpoints(self, setpoints: SetpointBatch) -> None:
+        self._fleet.send_setpoints(setpoints)
+
+    def hold(self, names: tuple[str, ...] | None = None) -> None:
+        self._fleet.hold(names)
+
+    def land(self, names: tuple[str, ...] | None = None) -> None:
+        self._fleet.land(names)
+
+    def emergency_stop(self) -> None:
+        self._fleet.emergency_stop()
+
+    def events(self) -> list[SafetyEvent]:
+        evs = self._fleet.events()
+        self._rec._fleet_events = {id(e): e for e in evs}  # the previous call's are handled by now
+        return evs
+
+    def close(self) -> None:
+        self._fleet.close()
 
 
 # --- the reader -------------------------------------------------------------------------------
@@ -1427,6 +1518,19 @@ def _tail_decode(raws: list, n: int) -> tuple[np.ndarray, np.ndarray] | None:
     return ns, vals.copy()
 
 
+def _tail_decode_var(raws: list) -> np.ndarray | None:
+    """The float64[] ``samples`` of little-endian MocapTimes messages, as (K, 4) rows."""
+    if not raws or any(r[1] != 1 for r in raws):
+        return None
+    parts = []
+    for r in raws:
+        (count,) = struct.unpack_from("<I", r, 24)  # after the stamp and frame_id "world"
+        if len(r) != 28 + 8 * count or count % 4:
+            return None
+        parts.append(r[28:])
+    return np.frombuffer(b"".join(parts), dtype="<f8").reshape(-1, 4).copy()
+
+
 def _header_ns(msg: Any) -> int:
     return int(msg.header.stamp.sec) * _NS + int(msg.header.stamp.nanosec)
 
@@ -1487,6 +1591,7 @@ def _decode(root: Path, conns: dict[int, _Conn], custom: dict[str, str], complet
     truth: dict[str, TruthStream] = {}
     contacts: list[Contact] = []
     vicon_subjects: dict[str, list[tuple[str, _Conn]]] = {}
+    exact_times: np.ndarray | None = None  # (K, 4) vehicle index, capture, arrival, seen (our bags)
     fast_tf = same_layout(_T)
 
     for c in conns.values():
@@ -1548,7 +1653,8 @@ def _decode(root: Path, conns: dict[int, _Conn], custom: dict[str, str], complet
                     data = json.loads(m.data_json) if m.data_json else {}
                 except json.JSONDecodeError:
                     data = {"raw": m.data_json}
-                safety.append(SafetyEvent(sec(_header_ns(m)), m.vehicle, m.kind, m.detail, data))
+                safety.append((SafetyEvent(sec(_header_ns(m)), m.vehicle, m.kind, m.detail, data),
+                               str(getattr(m, "source", ""))))
         elif t == TOPIC_INFEASIBLE and need(c, _INFEASIBLE):
             for m in deser(c):
                 infeasible.append(InfeasibleEvent(sec(_header_ns(m)), m.vehicle, m.stage, m.reason,
@@ -1568,6 +1674,10 @@ def _decode(root: Path, conns: dict[int, _Conn], custom: dict[str, str], complet
                 ns, vals = dec
             truth[name] = TruthStream(name, _ns_to_s(ns, origin), vals[:, 0:3], vals[:, 3:7],
                                       vals[:, 7:10], vals[:, 10:13])
+        elif t == TOPIC_MOCAP_TIMES and need(c, _MOCAP_TIMES):
+            dec = _tail_decode_var(c.raws)
+            exact_times = dec if dec is not None else np.concatenate(
+                [np.asarray(m.samples, dtype=float) for m in deser(c)] or [np.zeros(0)]).reshape(-1, 4)
         elif t == TOPIC_CONTACTS and need(c, _CONTACT):
             for m in deser(c):
                 contacts.append(Contact(sec(_header_ns(m)), m.body_a, m.body_b,
@@ -1611,16 +1721,30 @@ def _decode(root: Path, conns: dict[int, _Conn], custom: dict[str, str], complet
             if frame and frame != WORLD:
                 log.warning("%s: %s is in frame %r, not %r; poses are used as they are", root, c.topic,
                             frame, WORLD)
-            mocap[name] = MocapStream(name, c.topic, frame, child, _ns_to_s(ns, origin),
-                                      _ns_to_s(np.asarray(c.stamps, dtype=np.int64), origin),
-                                      vals[:, 0:3], vals[:, 3:7])
+            cap_s = _ns_to_s(ns, origin)
+            seen_s = None
+            arr_ns = np.asarray(c.stamps, dtype=np.int64)
+            arr_s = _ns_to_s(arr_ns, origin)
+            if exact_times is not None and info is not None and name in info.vehicles:
+                rows = exact_times[exact_times[:, 0] == info.vehicles.index(name)]
+                # the exact times, if they are these samples' (same count, same ns)
+                if (len(rows) == len(ns)
+                        and np.array_equal(np.rint(rows[:, 1] * 1e9).astype(np.int64) + origin, ns)
+                        and np.array_equal(np.rint(rows[:, 2] * 1e9).astype(np.int64) + origin, arr_ns)):
+                    cap_s, arr_s, seen_s = rows[:, 1].copy(), rows[:, 2].copy(), rows[:, 3].copy()
+                else:
+                    log.warning("%s: /run/mocap_times does not match %s; using ns stamps", root, c.topic)
+            mocap[name] = MocapStream(name, c.topic, frame, child, cap_s, arr_s, vals[:, 0:3], vals[:, 3:7],
+                                      seen_s if seen_s is not None else arr_s)
 
     psg.sort(key=lambda d: (d.time, d.iteration))
     plans.sort(key=lambda p: p.time)
-    safety.sort(key=lambda e: e.time)
+    safety.sort(key=lambda es: es[0].time)
+    safety_sources = [src for _, src in safety]
+    safety = [ev for ev, _ in safety]
     infeasible.sort(key=lambda e: e.time)
     if info is not None:  # keep the run's vehicle order
         order = {n: i for i, n in enumerate(info.vehicles)}
         mocap = dict(sorted(mocap.items(), key=lambda kv: order.get(kv[0], len(order))))
     return Bag(root, info, end, mocap, setpoints, statuses, psg, plans, safety, infeasible, truth,
-               contacts, custom, topics, counts, skipped, origin, complete)
+               contacts, custom, topics, counts, skipped, origin, complete, safety_sources)

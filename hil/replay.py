@@ -60,8 +60,10 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-# Events the run loop makes itself (and records); they are not replayed as fleet events.
-_RUN_LOOP_EVENT_KINDS = frozenset({"damage"})
+# Events the run loop makes itself (safety monitor, damage): in a bag that does not say where an
+# event came from (recorded without BagRecorder.watch), these kinds are not replayed as fleet events.
+_RUN_LOOP_EVENT_KINDS = frozenset({"damage", "pose_invalid", "stale_hold", "stale_land", "stale_recovered",
+                                   "separation", "separation_hard"})
 _DELIVERY_TOL_S = 1e-9  # as hil.ideal delivers: a sample arriving at t is seen at t
 
 
@@ -259,11 +261,15 @@ class ReplayFleet:
             raise BagError(f"{b.path}: no vehicles selected")
         self._names = wanted
         self._streams = [b.mocap[n] for n in wanted]
+        # A sample is delivered when the run first saw it (bags of this project log that moment;
+        # a backend may hand a sample over a little before its arrival stamp), else at its arrival.
+        self._seen = [np.maximum.accumulate(s.seen_times if s.seen_times is not None else s.arrival_times)
+                      for s in self._streams]
         self._sink = sink
         self._max_age = float(mocap_max_age_s)
         n = len(wanted)
-        first = min(float(s.arrival_times[0]) for s in self._streams if len(s.arrival_times))
-        last = max(float(s.arrival_times[-1]) for s in self._streams if len(s.arrival_times))
+        first = min(float(s[0]) for s in self._seen if len(s))
+        last = max(float(s[-1]) for s in self._seen if len(s))
         if b.info is not None:
             start, step = b.info.start_time, b.info.clock_step_s
         else:
@@ -275,9 +281,11 @@ class ReplayFleet:
         self._killed = False
         self._mode = ["manual"] * n
         self._ground_z = np.array([s.positions[0, 2] if len(s.positions) else np.nan for s in self._streams])
-        self._events = [e for e in b.safety_events
-                        if e.kind not in _RUN_LOOP_EVENT_KINDS and e.data.get("source") != "run"
-                        and (e.vehicle in wanted or e.vehicle == "")]
+        self._target_z = self._ground_z.copy()
+        sources = b.safety_sources if len(b.safety_sources) == len(b.safety_events) else [""] * len(b.safety_events)
+        self._events = [e for e, src in zip(b.safety_events, sources)
+                        if (src == "fleet" or (src == "" and e.kind not in _RUN_LOOP_EVENT_KINDS))
+                        and (e.vehicle in wanted or e.vehicle in ("", "*"))]
         self._event_pos = 0
         self._closed = False
 
@@ -299,7 +307,7 @@ class ReplayFleet:
         ta = np.full(n, np.nan)
         valid = np.zeros(n, dtype=bool)
         for i, s in enumerate(self._streams):
-            k = int(np.searchsorted(s.arrival_times, now + _DELIVERY_TOL_S, side="right")) - 1
+            k = int(np.searchsorted(self._seen[i], now + _DELIVERY_TOL_S, side="right")) - 1
             if k >= 0:
                 p[i], q[i], tc[i], ta[i], valid[i] = (s.positions[k], s.quaternions[k],
                                                       s.capture_times[k], s.arrival_times[k], True)
@@ -321,11 +329,16 @@ class ReplayFleet:
                     out.append(VehicleStatus(name, st.link, st.armed, st.in_air, st.mode,
                                              float(age[i]), st.healthy))
                     continue
+            # No logged status (a foreign bag, or recorded without BagRecorder.watch): what a
+            # PX4-like vehicle would say, judged from its motion capture.
             if self._landing[i] and valid_near_ground(snap.positions[i], self._ground_z[i]):
                 self._flying[i] = False
                 self._landing[i] = False
                 self._armed[i] = False
                 self._mode[i] = "manual"
+            elif (self._mode[i] == "takeoff" and np.isfinite(snap.positions[i, 2])
+                  and snap.positions[i, 2] >= self._target_z[i] - 0.05):
+                self._mode[i] = "hold"
             link = LinkState.CONNECTED if age[i] <= self._max_age else LinkState.LOST
             out.append(VehicleStatus(name, link, bool(self._armed[i]), bool(self._flying[i]),
                                      self._mode[i], float(age[i]), True))
@@ -351,6 +364,7 @@ class ReplayFleet:
             raise FleetError(f"take-off refused: not armed: "
                              f"{[n for n, a in zip(self._names, self._armed) if not a]}")
         self._command("takeoff", self._names)
+        self._target_z = self._ground_z + altitude_m
         self._flying[:] = True
         self._landing[:] = False
         self._mode = ["takeoff"] * len(self._names)
@@ -432,7 +446,8 @@ def valid_near_ground(p: np.ndarray, ground_z: float, tol: float = 0.05) -> bool
 
 class ReplayTruth:
     """The logged ground truth of a simulated run, on the replay clock (for reports only):
-    ``positions()`` (N, 3) the latest truth sample at or before now; ``contacts()`` as dicts."""
+    ``positions()`` (N, 3) and ``quaternions()`` (N, 4) of the latest truth sample at or before
+    now; ``contacts()`` as dicts."""
 
     def __init__(self, bag: Bag, fleet: ReplayFleet) -> None:
         missing = [n for n in fleet.names if n not in bag.truth]
@@ -442,14 +457,20 @@ class ReplayTruth:
         self._clock = fleet.clock
         self._contacts = [{"time": c.time, "bodies": [c.body_a, c.body_b]} for c in bag.contacts]
 
-    def positions(self) -> np.ndarray:
+    def _latest(self, field_name: str, width: int) -> np.ndarray:
         now = self._clock.now()
-        out = np.full((len(self._streams), 3), np.nan)
+        out = np.full((len(self._streams), width), np.nan)
         for i, s in enumerate(self._streams):
             k = int(np.searchsorted(s.times, now + _DELIVERY_TOL_S, side="right")) - 1
             if k >= 0:
-                out[i] = s.positions[k]
+                out[i] = getattr(s, field_name)[k]
         return out
+
+    def positions(self) -> np.ndarray:
+        return self._latest("positions", 3)
+
+    def quaternions(self) -> np.ndarray:
+        return self._latest("quaternions", 4)
 
     def contacts(self) -> list[dict]:
         return [c for c in self._contacts if c["time"] <= self._clock.now() + _DELIVERY_TOL_S]
@@ -578,7 +599,7 @@ def _rerun(bag: Bag, out: Path, with_figures: bool) -> dict[str, Any]:
                       simulated=truth is not None, clock=fleet.clock, clock_step_s=info.clock_step_s,
                       handle_signals=False)
     try:
-        result = run_experiment(exp, fleet, truth=truth, recorder=rec)
+        result = run_experiment(exp, rec.watch(fleet), truth=truth, recorder=rec)
     finally:
         rec.close()
         fleet.close()
@@ -591,7 +612,7 @@ def _rerun(bag: Bag, out: Path, with_figures: bool) -> dict[str, Any]:
     extra = {"replayed_from": str(bag.path), "original_backend": info.backend,
              "replay": {"setpoints_identical": comparison["setpoints_identical"],
                         "psg_identical": comparison["psg_identical"],
-                        "max_setpoint_difference_m": _num(sp.max_position_error_m)}}
+                        "max_setpoint_difference_m": float(sp.max_position_error_m)}}
     return write_report(exp, result, "replay", out, extra=extra, with_figures=with_figures)
 
 

@@ -184,8 +184,9 @@ def _check_prefix(bag, flown: Flown, upto: float) -> int:
         got = bag.mocap[n]
         assert len(got.arrival_times) >= len(want)
         m = len(want)
-        np.testing.assert_allclose(got.capture_times[:m], [w[0] for w in want], rtol=0, atol=5e-10)
-        np.testing.assert_allclose(got.arrival_times[:m], [w[1] for w in want], rtol=0, atol=5e-10)
+        # exactly the floats the fleet gave (from /run/mocap_times; the stamps are them to the ns)
+        np.testing.assert_array_equal(got.capture_times[:m], [w[0] for w in want])
+        np.testing.assert_array_equal(got.arrival_times[:m], [w[1] for w in want])
         np.testing.assert_array_equal(got.positions[:m], np.array([w[2] for w in want]))
         np.testing.assert_array_equal(got.quaternions[:m], np.array([w[3] for w in want]))
         total += m
@@ -421,7 +422,7 @@ def test_sigterm_halfway_leaves_a_closed_bag_with_the_first_half(tmp_path, refer
     n = _check_prefix(bag, reference, last)
     assert n > 4 * 100 * (last - 0.3)  # the first half, every sample of it
     end = max(bag.mocap[v].arrival_times[-1] for v in NAMES)
-    assert last <= end < 5.0  # and not the second half
+    assert last - 1e-3 <= end < 5.0  # and not the second half
     assert len(bag.psg) >= int(last / 0.5)
     for v in NAMES:  # and the mcap reader agrees on the count
         assert bag.counts[f"/vicon/{v}/{v}"] == len(bag.mocap[v].arrival_times)

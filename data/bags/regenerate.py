@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import re
 import shutil
 import sys
 import tempfile
@@ -25,17 +26,18 @@ sys.path.insert(0, str(ROOT))
 
 NO_PICTURES = "timelapse = false\nvideo = false\n"  # the bag is the point here, not the pictures
 
-# name -> (shipped experiment, text edits (old, new): old must occur exactly once; old None appends)
+# name -> (shipped experiment, text edits (regex, replacement): the regex must match exactly once;
+# None appends the replacement)
 SAMPLES: dict[str, tuple[str, list[tuple[str | None, str]]]] = {
     # Experiment C, 2 PSG iterations instead of up to 4 (the paper's run converged in 2).
     "c_psg_mpc_short": ("c_psg_mpc_quadrants", [
-        ('name = "c_psg_mpc_quadrants"', 'name = "c_psg_mpc_short"'),
-        ("iterations = 4", "iterations = 2"),
+        (r'(?m)^name = "c_psg_mpc_quadrants"$', 'name = "c_psg_mpc_short"'),
+        (r"(?m)^iterations = \d+$", "iterations = 2"),
         (None, "\n[outputs]\n" + NO_PICTURES),
     ]),
     # Experiment A as shipped: SCP planned once, 50 steps of 0.2 s.
     "a_scp_four_bars": ("a_scp_four_bars", [
-        ("[outputs]\n", "[outputs]\n" + NO_PICTURES),
+        (r"(?m)^\[outputs\]\n", "[outputs]\n" + NO_PICTURES),
     ]),
 }
 
@@ -50,9 +52,9 @@ def make(name: str, backend: str) -> Path:
         if old is None:
             text = text.rstrip("\n") + "\n" + new
             continue
-        if text.count(old) != 1:
-            raise SystemExit(f"{shipped}: edit {old!r} does not match exactly once; update SAMPLES")
-        text = text.replace(old, new)
+        text, count = re.subn(old, new, text)
+        if count != 1:
+            raise SystemExit(f"{shipped}: edit {old!r} matched {count} times, not once; update SAMPLES")
     with tempfile.TemporaryDirectory(prefix="bags-") as tmp:
         src = Path(tmp) / f"{name}.toml"
         src.write_text(text, encoding="utf-8")
