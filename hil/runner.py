@@ -113,7 +113,8 @@ def execute(exp: Experiment, backend: str, out: Path, realtime: bool = False, gu
         hook = be.pictures.frame if be.pictures is not None else None
         emergency = EmergencyStop(on_trigger=lambda reason: be.fleet.emergency_stop())
         with _Interrupts(emergency):
-            result = run_experiment(exp, fleet, truth=be.truth, recorder=recorder,
+            flown = recorder.watch(fleet) if recorder is not None else fleet  # statuses into the bag
+            result = run_experiment(exp, flown, truth=be.truth, recorder=recorder,
                                     frame_hook=hook, progress=progress,
                                     stop=lambda: emergency.stop_requested, emergency=emergency)
         if be.pictures is not None:
