@@ -260,3 +260,55 @@ def test_bags_with_nothing_to_replay_are_refused_clearly(tmp_path, capsys):
     (tmp_path / "broken" / "broken.mcap").write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 40)
     assert run_command(_args(tmp_path / "broken", tmp_path / "o3")) == 2
     assert "corrupted" in capsys.readouterr().out
+
+
+# --- the shipped bags ---------------------------------------------------------------------------
+
+SHIPPED = Path(__file__).resolve().parents[1] / "data" / "bags"
+STALE = ("the shipped bag no longer replays exactly: the guidance or the run loop changed since it "
+         "was recorded; regenerate it (data/bags/README.md)")
+
+
+@pytest.mark.parametrize("name", ["c_psg_mpc_short", "a_scp_four_bars"])
+def test_shipped_bags_open_in_both_readers(name):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    bag = read_bag(SHIPPED / name)
+    assert bag.complete and bag.end.outcome == "completed" and bag.skipped == {}
+    assert bag.info.experiment_name == name and bag.info.simulated and bag.info.clock_step_s > 0
+    assert bag.names == ("cf1", "cf2", "cf3", "cf4")
+    # every sample the ground loop saw (it polls at the 50 Hz setpoint rate, 20 Hz while waiting)
+    assert all(len(bag.mocap[n].arrival_times) > 600 for n in bag.names)
+    assert all(len(bag.truth[n].times) == len(bag.setpoints[n].times) for n in bag.names)
+    assert all(len(bag.statuses[n]) > 10 for n in bag.names)
+    with open(SHIPPED / name / "bag.mcap", "rb") as f:
+        n = sum(1 for _ in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages())
+    assert n == bag.message_count
+    if name.startswith("c_"):
+        assert len(bag.psg) == 2 and all(d.vehicles == bag.names for d in bag.psg)
+    else:
+        assert len(bag.plans) == 4 and not bag.psg  # SCP planned once, one plan per vehicle
+
+
+@pytest.mark.parametrize("name", ["c_psg_mpc_short", "a_scp_four_bars"])
+def test_replaying_a_shipped_bag_reproduces_its_run_and_report(name, tmp_path):
+    """``testbed replay`` re-flies the bag's experiment with its seed on the logged motion
+    capture: the same PSG decisions and setpoints, bit for bit, and the same report."""
+    out = tmp_path / "replay"
+    assert run_command(_args(SHIPPED / name, out, "--check")) == 0, STALE
+    cmp = json.loads((out / "replay.json").read_text())
+    for v in cmp["setpoints"]["per_vehicle"].values():
+        assert v["logged"] == v["replayed"] == v["matched"] > 500, STALE
+        assert v["max_position_error_m"] == v["max_velocity_error_mps"] == v["max_acceleration_error_mps2"] == 0.0, STALE
+    if name.startswith("c_"):
+        assert cmp["psg"]["all_identical"] and cmp["psg"]["identical"] == 2, STALE
+    original = json.loads((SHIPPED / f"{name}.report.json").read_text())
+    again = json.loads((out / "report.json").read_text())
+    for key in ("ended_by", "duration_s", "min_separation_m", "min_bar_clearance_m", "max_tracking_error_m",
+                "rms_tracking_error_m", "hellinger", "transitions", "bin_counts", "near_misses",
+                "final_positions_m", "measured_from", "replans", "goal_errors_m"):
+        assert again.get(key) == original.get(key), (key, STALE)
+    assert [e["kind"] for e in again["safety_events"]] == [e["kind"] for e in original["safety_events"]]
+    assert again["backend"] == "replay" and again["replay"]["setpoints_identical"]
+    assert (out / "trajectories.png").exists()
