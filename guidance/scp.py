@@ -7,53 +7,63 @@ accelerations ``U`` (T, 3) are the only variables)::
     subject to u_k in P_U (inner polytope of the ball ||u|| <= umax), k = 0..T-1
                v_k in P_V (inner polytope of the ball ||v|| <= vmax), k = 1..T-1;  v_T = 0
                p_k inside the room (shrunk, see below), k = 1..T;  p_T inside the target box
-               n . (p_j(t) - p_i(t)) >= R_eff  at the check points of every step (agents i < j)
-               n . (p_j(t) - c)_xy  >= R_eff  at the check points of every step (vertical bars)
+               n . (p_j(t) - p_i(t)) >= R_eff  at both ends of every segment (agents i it avoids)
+               n . (p_j(t) - c)_xy  >= R_eff  at both ends of every segment (vertical bars)
 
 **Norm bounds.** ``P_U`` and ``P_V`` are *inscribed* polytopes (:func:`inner_ball_polytope`):
 every point of them satisfies the true 2-norm bound, so a QP solution does too. ``faces`` faces
 per ring of azimuth times ``rings`` rings of elevation; in the horizontal plane the loss is
-``cos(pi/faces)`` at worst (3.4 % for 12 faces), vertical motion keeps the full bound.
+``cos(pi/faces)`` at worst (3.4 % for 12 faces), straight up or down there is none. The rows of a
+step are written lazily: only where the true norm of a solution exceeds its bound is the step's
+polytope added and the QP solved again, so the final plan meets every bound in the true 2-norm
+(checked) and is never more conservative than the full polytope.
 
 **Separation between samples.** The planner guarantees separation on the *continuous* trajectory
 (constant acceleration between samples), not only at the samples. Each step is cut into
-``subsamples`` pieces; the linearised half-space of a pair uses *one* normal ``n`` for the whole
-step and is imposed at every cut point. ``n . d(t)`` is a scalar quadratic whose second derivative
-is bounded by the relative acceleration (``2 umax`` between agents, ``umax`` to a bar), so between
-two cut points ``h`` apart it dips below the chord by at most ``a_rel h^2 / 8``. The radius is
+``subsamples`` segments; a pair's linearised half-space uses *one* normal ``n`` per segment,
+imposed at both of its ends. ``n . d(t)`` is then a scalar quadratic whose second derivative is
+bounded by the relative acceleration (``2 umax`` between agents, ``umax`` to a bar), so inside a
+segment of length ``h`` it dips below its chord by at most ``a_rel h^2 / 8``. The radius is
 therefore inflated: ``R_eff = Rcol + 2 umax h^2/8`` (``h = dt/subsamples``) between agents and
-``R_obs + umax h^2/8`` to a bar; then ``||d(t)|| >= n . d(t) >= Rcol`` at every instant. The room is
-shrunk by ``umax h^2/8`` per axis for the same reason. The only point not covered is the very start
-(the measured state is given, nothing can be done about it there).
+``R_obs + umax h^2/8`` to a bar; then ``||d(t)|| >= n . d(t) >= Rcol`` at every instant. With the
+defaults (2 segments per step) and the paper's 0.5 s steps, 2 m/s^2: 15.6 mm. The room is shrunk by
+``umax dt^2/8`` per axis for the same reason. The only point not covered is the start of the
+plan itself (the measured state is given).
 
-**Linearisation.** ``n`` comes from the nominal (previous iterate) relative position at the step.
-Where the nominal itself is in conflict (closer than ``R_eff``), a head-on nominal gives a normal
-along the line of approach and a half-space that forbids passing; so there the normal is tilted
-towards one side, perpendicular to the nominal relative velocity (``n ~ d + s R_eff e_perp``), with
-the side ``s`` chosen per pair from the nominal (pass on the side where the nominal already is;
-on the right when exactly symmetric). Any unit ``n`` gives a valid (conservative) constraint.
+**Linearisation.** ``n`` points from the other agent (or the bar axis) to the nominal (previous
+iterate) at the middle of the segment. Where the nominal itself is in a *moving* conflict, e.g.
+head-on, this normal lies along the line of approach and its half-space forbids passing; there the
+normal is tilted sideways, perpendicular to the nominal relative velocity, by an amount that fades
+out as the nominal leaves the conflict; the side is chosen per pair (the side where the nominal
+already is, the right when exactly symmetric). Any unit ``n`` gives a valid (conservative)
+constraint.
 
-**Which constraints.** Half-spaces are written for the (pair, step) whose nominal is within
-``R_eff + avoid_margin``; after each solve the solution is certified against *every* pair and step
-(and the norm, room, terminal rows are checked in true norms); a missed pair is added and the QP
-re-solved. So a returned plan is checked by this module, not just trusted from the solver.
+**Which constraints, and the check.** Half-spaces are written for the (pair, segment) whose nominal
+is within ``R_eff + avoid_margin``; pairs whose plans' bounding boxes are farther apart are not
+considered at all. Every solution is checked by this module: true norms, room, target, rest at the
+end, and a separation certificate against *every* pair and segment; a missed pair is added and the
+QP solved again. A solver's point that violates its own rows is rejected.
 
 **Infeasibility** never raises: a hard QP that fails (or whose solution fails the check) is
 re-solved with slack (one per step on the avoidance rows, one per axis on the target box, one on
 the room) at a large linear+quadratic penalty; if that fails too the agent brakes at ``umax`` and
-holds. Every such case is an :class:`InfeasibilityEvent` (agent, time, kind).
+holds (or keeps its previous plan in MPC). An agent that stays stuck with slack (squeezed between
+two others) is restarted from nominals bent sideways around the conflict. Every remaining case is
+an :class:`InfeasibilityEvent` (agent, time, kind).
 
 **The SCP loop (Method 2), Gauss-Seidel in priority order.** First every agent is planned without
-avoidance. Then sweeps go through the agents in index order (index 0 has the highest priority);
-agent ``j`` is re-solved when its last solve changed its plan by more than ``eps`` (infinity norm
-of the knot positions) or its current plan fails the certificate against the *current* plans of
-the agents ``i < j`` it must avoid. Gauss-Seidel (each agent sees the plans already updated in the
-same sweep) rather than Jacobi (everyone sees the previous sweep): agent ``j``'s half-spaces are
-then built about the actual final plans of ``i < j``, so after every sweep the whole plan is
-collision-free, and the sweep is what a decentralised swarm does when agents broadcast in priority
-order. Jacobi would linearise about plans that have since moved, needs more sweeps and can
-oscillate between two symmetric solutions. The loop stops when a sweep changes no plan by more than
-``eps`` (``converged``) or after ``max_iters`` sweeps.
+avoidance. Then sweeps go through the agents in index order (index 0 has the highest priority).
+Agent ``j`` is skipped when its current plan is certified against the current plans of the agents
+it avoids (``i < j``) and its last iteration had converged; otherwise it iterates (solve,
+re-linearise about the new plan) until its plan changes by at most ``eps`` (infinity norm of its
+segment end points, the paper's criterion) or ``max_iters``. Gauss-Seidel (each agent sees the
+plans already updated in the same sweep) rather than Jacobi (everyone sees the previous iterate):
+agent ``j``'s half-spaces are built about the *actual* plans of ``i < j``, which do not change after
+``j`` in that sweep, so after every sweep the whole plan is collision-free and, when every agent
+converged, one sweep is enough (the next only confirms it); it is also what a decentralised swarm
+does when agents broadcast in priority order. Jacobi would linearise about plans that have since
+moved, needs more sweeps and can oscillate between two symmetric solutions. The loop stops after a
+sweep that changed nothing (``converged`` when no agent hit ``max_iters``) or ``max_sweeps``.
 """
 
 from __future__ import annotations
