@@ -14,6 +14,7 @@ tests signal: it flies paced to the wall clock and prints ``tick <k> <t>`` as it
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import shutil
 import signal
@@ -449,6 +450,168 @@ def test_sigkill_loses_at_most_the_last_flush_interval(tmp_path, reference):
     # the child flies 10 ms of sim per ~2 ms of wall: a 0.1 s flush interval is <= 0.6 s of sim
     assert end >= last - 1.0
     _check_prefix(bag, reference, end)
+
+
+# --- a real run of experiment C ------------------------------------------------------------------
+
+SHORT_C = ROOT / "data" / "bags" / "c_psg_mpc_short"
+
+
+def _short_c_file(tmp_path: Path) -> Path:
+    """Experiment C as the shipped sample bag flew it (2 PSG iterations), from the bag itself."""
+    path = tmp_path / "c_psg_mpc_short.toml"
+    path.write_text(read_bag(SHORT_C).info.experiment_file)
+    return path
+
+
+def _frozen(x):
+    """A copy of ``x`` that the caller cannot change afterwards (arrays copied; immutable kept)."""
+    if isinstance(x, np.ndarray):
+        return x.copy()
+    if dataclasses.is_dataclass(x) and not isinstance(x, type) and isinstance(x, (PoseSnapshot, SetpointBatch)):
+        return dataclasses.replace(x, **{f.name: _frozen(getattr(x, f.name)) for f in dataclasses.fields(x)})
+    return x
+
+
+class _Tee:
+    """Keeps a copy of every record_* call made to a BagRecorder, then makes it."""
+
+    def __init__(self, rec: BagRecorder) -> None:
+        self.rec = rec
+        self.calls: list = []
+
+    def __getattr__(self, name: str):
+        attr = getattr(self.rec, name)
+        if not name.startswith("record_"):
+            return attr
+
+        def call(*args, **kwargs):
+            self.calls.append((name, tuple(_frozen(a) for a in args), kwargs))
+            return attr(*args, **kwargs)
+
+        return call
+
+
+def test_round_trip_of_a_full_experiment_c_run(tmp_path):
+    """Experiment C flown by the project's run loop on the ideal backend: every message the
+    loop recorded is read back equal."""
+    from hil.experiment import run_experiment
+    from hil.experiment_config import load_experiment
+    from hil.runner import make_backend
+
+    exp = load_experiment(_short_c_file(tmp_path))
+    be = make_backend(exp, "ideal")
+    rec = BagRecorder(tmp_path / "c", be.fleet.names, experiment_name=exp.name, experiment_text=exp.text,
+                      seed=exp.seed, backend="ideal", simulated=True, clock=be.fleet.clock,
+                      clock_step_s=be.fleet.clock.dt, handle_signals=False)
+    tee = _Tee(rec)
+    with rec:
+        result = run_experiment(exp, rec.watch(be.fleet), truth=be.truth, recorder=tee)
+    assert result.ended_by == "completed"
+    bag = read_bag(tmp_path / "c")
+    names = bag.names
+    mocap = {n: [] for n in names}
+    setpoints = {n: [] for n in names}
+    truth = {n: [] for n in names}
+    plans, psg, safety, infeasible = [], [], [], []
+    for name, args, kwargs in tee.calls:
+        if name == "record_mocap":
+            snap = args[0]
+            for i, n in enumerate(names):
+                if snap.valid[i] and (not mocap[n] or mocap[n][-1][0] != snap.capture_times[i]):
+                    mocap[n].append((snap.capture_times[i], snap.arrival_times[i], snap.positions[i], snap.quaternions[i]))
+        elif name == "record_setpoints":
+            t, rows, b = args
+            for i, n in enumerate(rows):
+                if b.mask is None or b.mask[i]:
+                    setpoints[n].append(np.r_[t, b.positions[i], b.velocities[i], b.accelerations[i], b.yaws[i]])
+        elif name == "record_truth":
+            t, rows, p, q = args[:4]
+            for i, n in enumerate(rows):
+                truth[n].append(np.r_[t, p[i], q[i]])
+        elif name == "record_plan":
+            plans.append((args[0], args[1], args[2]))
+        elif name == "record_psg":
+            psg.append(args)
+        elif name == "record_event":
+            (safety if isinstance(args[0], SafetyEvent) else infeasible).append(args[0])
+        else:
+            raise AssertionError(f"unexpected call {name}")
+    assert len(psg) == 2 and len(plans) > 20 and sum(map(len, mocap.values())) > 2000
+    for n in names:
+        got = bag.mocap[n]
+        np.testing.assert_array_equal(got.capture_times, [m[0] for m in mocap[n]])
+        np.testing.assert_array_equal(got.arrival_times, [m[1] for m in mocap[n]])
+        np.testing.assert_array_equal(got.positions, [m[2] for m in mocap[n]])
+        np.testing.assert_array_equal(got.quaternions, [m[3] for m in mocap[n]])
+        sp = bag.setpoints[n]
+        want = np.array(setpoints[n])
+        np.testing.assert_allclose(sp.times, want[:, 0], rtol=0, atol=5e-10)
+        np.testing.assert_array_equal(np.hstack([sp.positions, sp.velocities, sp.accelerations, sp.yaws[:, None]]),
+                                      want[:, 1:])
+        tr = np.array(truth[n])
+        np.testing.assert_array_equal(np.hstack([bag.truth[n].positions, bag.truth[n].quaternions]), tr[:, 1:])
+    got_plans = sorted(bag.plans, key=lambda p: (round(p.time, 9), p.vehicle))
+    want_plans = sorted(plans, key=lambda p: (round(p[0], 9), p[1]))
+    assert len(got_plans) == len(want_plans)
+    for g, (t, n, tr) in zip(got_plans, want_plans):
+        assert g.vehicle == n and abs(g.time - t) < 5e-10
+        for a in ("times", "positions", "velocities", "accelerations"):
+            np.testing.assert_array_equal(getattr(g, a), getattr(tr, a))
+    for d, (t, it, h, cur, tgt) in zip(bag.psg, psg):
+        assert (d.iteration, d.hellinger_distance) == (it, h)
+        np.testing.assert_array_equal(d.current_bins, cur)
+        np.testing.assert_array_equal(d.target_bins, tgt)
+    assert [(e.vehicle, e.kind, e.detail) for e in bag.safety_events] == [(e.vehicle, e.kind, e.detail) for e in safety]
+    assert [(e.vehicle, e.stage, e.reason) for e in bag.infeasible_events] == \
+        [(e.vehicle, e.stage, e.reason) for e in infeasible]
+    assert set(bag.safety_sources) <= {"fleet", "run"}
+    assert all(len(bag.statuses[n]) > 10 for n in names)  # what the fleet answered, via watch()
+    assert bag.info.experiment_file == exp.text and bag.info.seed == exp.seed == 3
+
+
+def test_a_real_run_process_killed_with_sigterm_halfway(tmp_path):
+    """``testbed run`` (experiment C, ideal backend, paced to the wall clock) gets SIGTERM
+    halfway: it stops cleanly (the vehicles land) and its bag opens and holds the first half."""
+    exp_file = _short_c_file(tmp_path)
+    out = tmp_path / "run"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "run", str(exp_file), "--backend", "ideal",
+                             "--realtime", "--out", str(out)], cwd=str(ROOT), env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    full = read_bag(SHORT_C).end.time  # the whole run is about this long (25 s)
+    reached = 0.0
+    deadline = time.monotonic() + 90
+    try:
+        while reached < 0.5 * full and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.5)
+            try:
+                live = read_bag(out / "bag", recover=True)
+                reached = max((s.times[-1] for s in live.setpoints.values() if len(s.times)), default=0.0)
+            except BagError:
+                pass
+        assert proc.poll() is None and reached >= 0.5 * full, proc.stderr.read() if proc.poll() is not None else ""
+        proc.send_signal(signal.SIGTERM)
+        code = proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    err = proc.stderr.read()
+    assert code == 130, err[-3000:]  # interrupted: stopped cleanly
+    bag = read_bag(out / "bag")
+    assert bag.complete and bag.end.outcome == "interrupted", err[-3000:]
+    sp = bag.setpoints["cf1"].times
+    assert reached - 1e-6 <= sp[-1] < full - 3.0  # the first half, not the second
+    gaps = np.diff(sp)
+    assert gaps.max() < 0.1  # setpoints all the way, at 50 Hz
+    assert len(bag.psg) >= 1
+    for n in bag.names:  # motion capture all the way to the landing
+        m = bag.mocap[n]
+        assert m.arrival_times[-1] > sp[-1] and np.diff(m.arrival_times).max() < 0.2
+        assert m.positions[-1, 2] < 0.1  # landed
+    report = json.loads((out / "report.json").read_text())
+    assert report["ended_by"] == "interrupted"
 
 
 # --- broken files and bad input ------------------------------------------------------------------
