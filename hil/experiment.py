@@ -415,24 +415,25 @@ class _Run:
                 break
 
     def _bin_targets(self, grid: BinGrid, current: np.ndarray, targets: np.ndarray) -> list[Target]:
-        """Where each agent flies this iteration: an agent that stays in its bin holds where it
-        is; one that changes bin goes to the inner half of the new bin (a minimum-energy end in
-        the whole box would stop on the bin's edge, next to the agents of the neighbour bin);
-        an inactive agent holds."""
+        """Where each agent flies this iteration, ending at the flight altitude (one layer: no
+        vehicle ends above another, so that landing straight down is safe). An agent that stays
+        in its bin may end anywhere in it (its minimum-energy plan stays put, yet it can make room
+        for arrivals); one that changes bin ends at least the collision radius inside the new bin
+        (a minimum-energy end in the whole box would stop on its edge, next to the agents of the
+        neighbour bin); an inactive agent holds."""
         out = []
-        hold_z = 0.0 + self.exp.altitude_m
+        z = float(np.clip(self.exp.altitude_m, grid.z_band[0], grid.z_band[1]))
+        edge = self.plan_settings.rcol
         for i, b in enumerate(targets):
-            if b < 0 or b == current[i] or not self.active[i]:
-                p = self.mocap.p[i].copy()
-                if b >= 0:
-                    p[2] = np.clip(p[2], grid.z_band[0], grid.z_band[1])
-                out.append(Target.point(p, 0.05))
+            if b < 0 or not self.active[i]:
+                out.append(Target.point(self.mocap.p[i].copy(), 0.05))
                 continue
             lo, hi = grid.box(int(b))
-            quarter = 0.25 * (hi - lo)
-            quarter[2] = 0.0
-            lo, hi = lo + quarter, hi - quarter
-            lo[2] = hi[2] = np.clip(hold_z, grid.z_band[0], grid.z_band[1])
+            lo[2] = hi[2] = z
+            if b != current[i]:  # keep arrivals off the edges shared with the neighbour bins
+                inset = np.minimum(edge, 0.25 * (hi - lo))
+                inset[2] = 0.0
+                lo, hi = lo + inset, hi - inset
             out.append(Target.box(lo, hi))
         return out
 
