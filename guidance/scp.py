@@ -437,49 +437,51 @@ def _relative(own: np.ndarray, others: _Others) -> np.ndarray:
 
 
 def _normals(d: np.ndarray, others: _Others, conflict_pad: np.ndarray, salt: int) -> np.ndarray:
-    """Unit normals (M, T, 3) from nominal relative check points ``d`` (M, T, Q, 3) (module
+    """Unit normals (M, S, 3) from nominal relative segment ends ``d`` (M, S, 2, 3) (module
     docstring: radial, tilted sideways where the nominal is in a moving conflict)."""
-    centre = d.mean(axis=2)
-    dist = np.linalg.norm(centre, axis=2)
+    centre = 0.5 * (d[:, :, 0] + d[:, :, 1])
+    dist = np.sqrt(np.einsum("msi,msi->ms", centre, centre))
     conflict = dist < conflict_pad
     n = centre.copy()
-    ang = 2.399963 * (salt + np.arange(d.shape[0]))[:, None]  # golden angle: any fixed side
-    fallback = np.stack([np.cos(ang), np.sin(ang)], axis=2) * np.ones_like(dist)[..., None]
-    if np.any(conflict):
-        w = d[:, :, -1, :2] - d[:, :, 0, :2]
-        wn = np.linalg.norm(w, axis=2)
+    rows = np.nonzero(conflict.any(axis=1))[0]
+    if rows.size:
+        c_r, d_r, pad_r = centre[rows], d[rows], conflict_pad[rows]
+        w = d_r[:, :, 1, :2] - d_r[:, :, 0, :2]
+        wn = np.sqrt(np.einsum("msi,msi->ms", w, w))
         perp = np.stack([w[..., 1], -w[..., 0]], axis=2) / np.maximum(wn, 1e-12)[..., None]
         # The tilt fades out as the nominal leaves the conflict (normals vary continuously) and
         # when the pair hardly moves relative to each other (no head-on to break: push apart).
-        weight = (np.clip(1.0 - dist / conflict_pad, 0.0, 1.0)
-                  * np.clip(wn / (0.5 * conflict_pad), 0.0, 1.0))
-        along = np.einsum("mtj,mtj->mt", centre[..., :2], perp)
+        weight = (np.clip(1.0 - dist[rows] / pad_r, 0.0, 1.0)
+                  * np.clip(wn / (0.5 * pad_r), 0.0, 1.0))
+        along = np.einsum("msj,msj->ms", c_r[..., :2], perp)
         side = np.sign(np.sum(weight * along, axis=1))
         side[side == 0.0] = 1.0
-        tilt = np.zeros_like(centre)
-        tilt[..., :2] = (side[:, None] * weight * conflict_pad)[..., None] * perp
-        n = centre + tilt
-    norm = np.linalg.norm(n, axis=2)
+        n[rows, :, :2] += (side[:, None] * weight * pad_r)[..., None] * perp
+    norm = np.sqrt(np.einsum("msi,msi->ms", n, n))
     tiny = norm < 1e-9
     if np.any(tiny):
-        n[..., :2] = np.where(tiny[..., None], fallback, n[..., :2])
-        n[..., 2] = np.where(tiny, 0.0, n[..., 2])
-        norm = np.where(tiny, 1.0, norm)
+        ang = 2.399963 * (salt + np.nonzero(tiny)[0])  # golden angle: any fixed side
+        n[tiny] = np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], axis=1)
+        norm[tiny] = 1.0
     return n / norm[..., None]
 
 
 def _certify(own: np.ndarray, others: _Others, normals: np.ndarray, use_given: np.ndarray,
              skip: np.ndarray) -> np.ndarray:
-    """Shortfall (M, T) of the separation certificate (> 0 means not certified), m."""
+    """Shortfall (M, S) of the separation certificate (> 0 means not certified), m: the larger of
+    the bounds given by the segment's own radial normal and by ``normals`` where ``use_given``."""
     d = _relative(own, others)
-    centre = d.mean(axis=2)
-    cn = np.linalg.norm(centre, axis=2, keepdims=True)
-    own_n = centre / np.maximum(cn, 1e-12)
-    worst = np.where(skip[None], np.inf, np.einsum("mtqj,mtj->mtq", d, own_n)).min(axis=2)
+    centre = 0.5 * (d[:, :, 0] + d[:, :, 1])
+    cn = np.sqrt(np.einsum("msi,msi->ms", centre, centre))
+    own_n = centre / np.maximum(cn, 1e-12)[..., None]
+    proj = np.einsum("msqj,msj->msq", d, own_n)
+    proj[:, skip] = np.inf
+    worst = proj.min(axis=2)
     if np.any(use_given):
-        # Either normal certifies the step (any unit normal gives a valid bound).
-        given = np.where(skip[None], np.inf, np.einsum("mtqj,mtj->mtq", d, normals)).min(axis=2)
-        worst = np.where(use_given, np.maximum(worst, given), worst)
+        # Either normal certifies the segment (any unit normal gives a valid bound).
+        given = np.einsum("msqj,msj->msq", d, normals)
+        given[:, skip] = np.inf
+        worst = np.where(use_given, np.maximum(worst, given.min(axis=2)), worst)
     short = others.radius - worst
     return np.where(others.active, short, -np.inf)
 
@@ -595,7 +597,8 @@ def solve_agent(
             nominal = prob.hold_points(p0)
         d_nom = _relative(nominal, others)
         normals = _normals(d_nom, others, others.radius, agent)
-        near = np.linalg.norm(d_nom, axis=3).min(axis=2) < others.radius + s.avoid_margin
+        near = (np.einsum("msqi,msqi->msq", d_nom, d_nom).min(axis=2)
+                < (others.radius + s.avoid_margin) ** 2)
         selected = near & others.active
     else:
         normals = np.zeros((0, prob.S, 3))
@@ -850,16 +853,22 @@ def _scp_loop(
         return np.stack([np.min([a.min(axis=(0, 1)) for a in arrays], axis=0),
                          np.max([a.max(axis=(0, 1)) for a in arrays], axis=0)])
 
-    def others_of(j: int, reg: np.ndarray, pad: float) -> _Others | None:
+    not_self = ~np.eye(n, dtype=bool)
+
+    def candidates(j: int, reg: np.ndarray, pad: float) -> tuple[np.ndarray, np.ndarray]:
         lo_r, hi_r = reg[0] - pad, reg[1] + pad
         overlap = np.all((boxes[:, 0] <= hi_r + reach) & (boxes[:, 1] >= lo_r - reach), axis=1)
-        ids = np.nonzero(neighbours[j] & (np.arange(n) != j) & overlap)[0]
+        ids = np.nonzero(neighbours[j] & not_self[j] & overlap)[0]
         if bar_pts is not None:
             near_bar = np.all((bars_xy <= hi_r[:2] + bar_reach) & (bars_xy >= lo_r[:2] - bar_reach),
                               axis=1)
             bars = np.nonzero(bar_mask[j] & near_bar)[0]
         else:
             bars = np.zeros(0, int)
+        return ids, bars
+
+    def others_of(j: int, reg: np.ndarray, pad: float) -> _Others | None:
+        ids, bars = candidates(j, reg, pad)
         if ids.size == 0 and bars.size == 0:
             return None
         parts = [pts[ids]]
@@ -902,8 +911,10 @@ def _scp_loop(
             pts[j] = new_pts
             nominal[j] = new_pts
             boxes[j] = region(new_pts)
-            grown = others_of(j, boxes[j], 0.0)
-            if grown is not None and not np.all(np.isin(grown.label, oth.label)):
+            g_ids, g_bars = candidates(j, boxes[j], 0.0)
+            labels = set(oth.label.tolist())
+            if not (labels.issuperset(g_ids.tolist())
+                    and labels.issuperset((-1 - g_bars).tolist())):
                 # The plan moved next to agents or bars the QP did not see: add them.
                 oth = others_of(j, region(new_pts, start_pts), s.avoid_margin)
                 continue
@@ -960,11 +971,16 @@ def _scp_loop(
                 dirty[j] = False
                 continue
             if not dirty[j] or sweeps == 1:
-                if last_rows[j] is not None and np.array_equal(last_rows[j][2], oth.label):
-                    given_n, given_sel = last_rows[j][:2]
-                else:
-                    given_n = np.zeros((oth.pts.shape[0], prob.S, 3))
-                    given_sel = np.zeros((oth.pts.shape[0], prob.S), bool)
+                given_n = np.zeros((oth.pts.shape[0], prob.S, 3))
+                given_sel = np.zeros((oth.pts.shape[0], prob.S), bool)
+                if last_rows[j] is not None:
+                    # The normals of j's last QP, matched by label (the sets can differ).
+                    l_n, l_sel, l_lab = last_rows[j]
+                    where = {int(lab): r for r, lab in enumerate(l_lab)}
+                    idx = np.array([where.get(int(lab), -1) for lab in oth.label])
+                    hit = idx >= 0
+                    given_n[hit] = l_n[idx[hit]]
+                    given_sel[hit] = l_sel[idx[hit]]
                 short = _certify(pts[j], oth, given_n, given_sel, prob.skip)
                 if not np.any(short > _TOL):
                     dirty[j] = False
