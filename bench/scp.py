@@ -22,6 +22,7 @@ import warnings
 import numpy as np
 
 from guidance.scp import AgentProblem, ScpSettings, others_from, plan, solve_agent, target_boxes
+from guidance.trajectory import TrajectorySet
 
 
 def psg_iteration(rng: np.random.Generator, n: int = 200, side: float = 2.5, z: float = 1.0):
@@ -173,9 +174,27 @@ def main() -> None:
             cv_diff.append(float(np.abs(p1 - p2).max()))
     ours = float(np.median(results[SETTINGS.solver]))
     cv = float(np.median(cv_times))
-    print(f"  cvxpy+clarabel median {1e3 * cv:7.3f} ms   p95 {1e3 * np.percentile(cv_times, 95):7.3f} ms"
-          f"   (true cones; max position difference to ours {max(cv_diff, default=float('nan')):.3f} m)")
+    worst = max(cv_diff, default=float("nan"))
+    print(f"  cvxpy+clarabel median {1e3 * cv:7.3f} ms   p95 "
+          f"{1e3 * np.percentile(cv_times, 95):7.3f} ms   (true cones; max position difference "
+          f"to ours {worst:.4f} m)")
     print(f"ratio cvxpy+clarabel / ours ({SETTINGS.solver}) per subproblem: {cv / ours:.1f}x")
+
+    # The ground station samples every plan at 50 Hz: one TrajectorySet.sample for 200 agents,
+    # against a Python loop over Trajectory.sample.
+    tset = TrajectorySet(res.trajectories)
+    ts = np.linspace(0.0, 10.0, 500)
+    t = time.perf_counter()
+    for tt in ts:
+        tset.sample(float(tt))
+    vec = (time.perf_counter() - t) / ts.size
+    t = time.perf_counter()
+    for tt in ts[:50]:
+        for tr in res.trajectories:
+            tr.sample(float(tt))
+    loop = (time.perf_counter() - t) / 50
+    print(f"sampling 200 trajectories at one time: TrajectorySet {1e6 * vec:.0f} us, loop over "
+          f"Trajectory.sample {1e6 * loop:.0f} us, ratio {loop / vec:.1f}x")
 
 
 if __name__ == "__main__":

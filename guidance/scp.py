@@ -1,4 +1,4 @@
-"""Collision-free minimum-energy trajectories by sequential convex programming (Problem 2, Method 2).
+"""Collision-free minimum-energy trajectories by SCP (the paper's Problem 2 and Method 2).
 
 Each agent ``j`` solves a small dense QP (the *condensed* form of :mod:`guidance.dynamics`: the
 accelerations ``U`` (T, 3) are the only variables)::
