@@ -150,6 +150,22 @@ def test_200_agents_one_psg_iteration_keep_rcol(capsys):
     assert np.linalg.norm(ends - goals, axis=1).max() <= s.goal_tolerance + 1e-9
 
 
+def test_exactly_symmetric_swap_on_a_circle():
+    # Six agents swap antipodal places through the centre: every pair meets head-on, and the
+    # straight nominals all pass through one point at one time (the degenerate linearisation).
+    a = np.linspace(0.0, 2 * np.pi, 6, endpoint=False)
+    starts = np.column_stack([2 * np.cos(a), 2 * np.sin(a), np.full(6, 1.0)])
+    goals = starts * np.array([-1.0, -1.0, 1.0])
+    s = ScpSettings(dt=0.2, steps=40, room_lo=(-5, -5, 0), room_hi=(5, 5, 3))
+    res = plan(starts, goals, None, s)
+    assert res.converged and res.events == ()
+    _, p, v, a_ = _sampled(res.trajectories, 9.0)
+    assert _min_pair(p) >= 0.35
+    assert np.linalg.norm(v, axis=2).max() <= 1.0 * (1 + 1e-6)
+    assert np.linalg.norm(a_, axis=2).max() <= 2.0 * (1 + 1e-6)
+    assert np.linalg.norm(p[-1] - goals, axis=1).max() <= 0.05
+
+
 # --- the parts --------------------------------------------------------------------------------
 @pytest.mark.parametrize("faces,rings", [(3, 2), (8, 2), (12, 4), (24, 6)])
 def test_polytope_is_inscribed_in_the_ball(faces, rings):
