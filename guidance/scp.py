@@ -46,7 +46,8 @@ QP solved again. A solver's point that violates its own rows is rejected.
 
 **Infeasibility** never raises: a hard QP that fails (or whose solution fails the check) is
 re-solved with slack (one per step on the avoidance rows, one per axis on the target box, one on
-the room) at a large linear+quadratic penalty; if that fails too the agent brakes at ``umax`` and
+the room) at a large linear+quadratic penalty (``slack_penalty`` per metre, ten times that on
+avoidance: a plan rather misses its target than closes in on another agent); if that fails too the agent brakes at ``umax`` and
 holds (or keeps its previous plan in MPC). An agent that stays stuck with slack (squeezed between
 two others) is restarted from nominals bent sideways around the conflict. Every remaining case is
 an :class:`InfeasibilityEvent` (agent, time, kind).
@@ -657,8 +658,10 @@ def solve_agent(
                 h_soft = np.concatenate([h, np.zeros(n_s)])
                 pm = np.zeros((n_var + n_s, n_var + n_s))
                 pm[:n_var, :n_var] = prob.p_mat
-                pm[n_var:, n_var:] = rho * np.eye(n_s)
-                qv = np.concatenate([prob.q_vec, np.full(n_s, rho)])
+                # Safety first: avoidance slack costs ten times more than missing the target.
+                weights = np.concatenate([np.full(t_count, 10.0 * rho), np.full(4, rho)])
+                pm[n_var:, n_var:] = np.diag(weights)
+                qv = np.concatenate([prob.q_vec, weights])
                 aq = np.hstack([a_eq, np.zeros((3, n_s))])
                 ini = None if init is None else np.concatenate([init, np.zeros(n_s)])
                 x = _qp(prob, pm, qv, g_soft, h_soft, aq, b_eq, ini)

@@ -236,6 +236,21 @@ def test_infeasible_qp_falls_back_to_braking():
     assert tr.sample(4.0)[1] == pytest.approx(np.zeros(3), abs=1e-9)
 
 
+def test_target_on_an_obstacle_misses_the_target_not_the_obstacle():
+    # Agent 0 is sent to where a lost (inactive) agent hovers: the plan must keep Rcol from it and
+    # report the target as unreachable, with the agent and the time.
+    starts = np.array([[-1.5, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    goals = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    s = ScpSettings(dt=0.2, steps=30, room_lo=(-3, -3, 0), room_hi=(3, 3, 3))
+    res = plan(starts, goals, None, s, active=np.array([True, False]))
+    ev = [e for e in res.events if e.kind == "unreachable_target"]
+    assert ev and ev[0].agent == 0 and ev[0].time == pytest.approx(6.0)
+    assert 0 in res.slack_agents
+    _, p, v, _ = _sampled(res.trajectories, 7.0)
+    assert np.linalg.norm(p[:, 0] - starts[1], axis=1).min() >= 0.35 - 1e-6
+    assert np.abs(v[-1]).max() < 1e-9
+
+
 def test_inactive_agent_is_an_obstacle_or_ignored():
     starts = np.array([[-1.5, 0.0, 1.0], [0.0, 0.0, 1.0]])
     goals = np.array([[1.5, 0.0, 1.0], [0.0, 0.0, 1.0]])
