@@ -208,9 +208,11 @@ class InfeasibilityEvent:
 
 @dataclass(frozen=True)
 class ScpResult:
-    """Output of :func:`plan`: one trajectory per agent (index order), the number of sweeps, whether
-    the loop converged, the infeasibility events, and counters (``solves``: QPs solved;
-    ``agent_solves`` (N,); ``slack_agents``: agents that needed slack or a fallback)."""
+    """Output of :func:`plan`: one trajectory per agent (index order, all starting at ``t0`` and
+    ending at rest), ``iterations`` = Gauss-Seidel sweeps run (the last one only confirms when
+    ``converged``), whether the loop converged, the infeasibility events, and counters
+    (``solves``: QPs solved; ``agent_solves`` (N,); ``slack_agents``: agents whose final plan
+    needed slack or a fallback)."""
 
     trajectories: tuple[Trajectory, ...]
     iterations: int
@@ -964,7 +966,7 @@ def _scp_loop(
     dirty = active.copy()
     sweeps = 0
     converged = False
-    order = np.nonzero(active)[0]
+    order = [int(j) for j in np.nonzero(active)[0]]
     while sweeps < s.max_sweeps:
         sweeps += 1
         changed_any = False

@@ -92,6 +92,27 @@ def test_inactive_agent_is_avoided():
     assert np.linalg.norm(p[-1, 0] - goals[0]) <= 0.05
 
 
+def test_noisy_measurements_never_crash_and_events_name_agent_and_time():
+    # Motion capture noise (3 cm, 5 cm/s) on every measured state; re-planned every 0.4 s.
+    rng = np.random.default_rng(0)
+    mpc = MpcScp(SCP_B, MPC_B, 3)
+    states = np.hstack([STARTS_B, np.zeros((3, 3))])
+    events = []
+    for k in range(30):
+        t = 0.4 * k
+        step = mpc.replan(t, states, GOALS_B, BAR, final_time=10.0)
+        events += step.events
+        states = np.array([tr.state(t + 0.4) for tr in step.trajectories])
+        states[:, :3] += rng.normal(0.0, 0.03, (3, 3))
+        states[:, 3:] += rng.normal(0.0, 0.05, (3, 3))
+        assert all(np.linalg.norm(tr.accelerations, axis=1).max() <= 2.0 * (1 + 1e-6)
+                   for tr in step.trajectories)
+    for e in events:
+        assert isinstance(e.agent, int) and 0 <= e.agent < 3
+        assert 0.0 <= e.time <= 10.0 + MPC_B.min_duration
+    assert np.linalg.norm(states[:, :3] - GOALS_B, axis=1).max() < 0.2
+
+
 def test_settings_validation():
     with pytest.raises(ConfigError, match="replan_period"):
         from_table(MpcSettings, {"replan_period": 5.0}, "exp.toml", "mpc")
