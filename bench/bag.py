@@ -10,10 +10,10 @@ Recording cost: the ideal backend (``hil.ideal.IdealFleet``, 10 ms lockstep, 100
 by a closed loop at 50 Hz for 60 s, with and without a :class:`hil.bag.BagRecorder` (mocap,
 setpoints, truth, statuses every 0.5 s). That loop does no planning, so the fraction is an upper
 bound for a real run, whose guidance (MPC-SCP) costs far more per tick. The time spent inside the
-recorder's calls is also measured directly. With ``--run EXPERIMENT`` (needs the run loop), the
-same is measured on a real run of that experiment on the ideal backend.
+recorder's calls is also measured directly. With ``--run EXPERIMENT``, the same is measured on a
+real run of the project's run loop (``--backend sim``: PyBullet, the default; or ``ideal``).
 
-    python bench/bag.py [--repeats 3] [--run c_psg_mpc_quadrants]
+    python bench/bag.py [--repeats 3] [--run c_psg_mpc_quadrants [--backend sim|ideal]]
 
 Prints medians over ``--repeats``.
 """
@@ -175,28 +175,37 @@ def fly(path: Path | None, seconds: float = SECONDS) -> tuple[float, float]:
     return time.perf_counter() - wall, inside
 
 
-def run_experiment_cost(name: str, tmp: Path) -> tuple[float, float, float]:
-    """(wall without bag, wall with bag, s inside the recorder) for a real run on the ideal backend."""
+def run_experiment_cost(name: str, backend: str, tmp: Path) -> tuple[float, float, float, int]:
+    """(wall without bag, wall with bag, s inside the recorder, messages) for a real run of the
+    run loop on ``backend``, the recorder made and used as ``hil.runner.execute`` does."""
     from hil.experiment import run_experiment
     from hil.experiment_config import load_experiment
-    from hil.ideal_backend import make_ideal
+    from hil.runner import make_backend
 
     exp = load_experiment(name)
     results = []
     for with_bag in (False, True):
-        be = make_ideal(exp)
-        rec = None
-        if with_bag:
-            rec = _TimedRecorder(BagRecorder(tmp / f"run-{time.monotonic_ns()}", be.fleet.names,
-                                             experiment_name=exp.name, experiment_text=exp.text,
-                                             seed=exp.seed, backend="ideal", simulated=True,
-                                             clock=be.fleet.clock, clock_step_s=0.01, handle_signals=False))
-        w0 = time.perf_counter()
-        run_experiment(exp, be.fleet, truth=be.truth, recorder=rec)
-        if rec is not None:
-            rec.close()
-        results.append((time.perf_counter() - w0, rec.inside if rec is not None else 0.0))
-    return results[0][0], results[1][0], results[1][1]
+        be = make_backend(exp, backend)
+        try:
+            rec = None
+            fleet = be.fleet
+            if with_bag:
+                rec = _TimedRecorder(BagRecorder(tmp / f"run-{time.monotonic_ns()}", be.fleet.names,
+                                                 experiment_name=exp.name, experiment_text=exp.text,
+                                                 seed=exp.seed, backend=backend, simulated=True,
+                                                 clock=be.fleet.clock, clock_step_s=be.fleet.clock.dt,
+                                                 handle_signals=False))
+                fleet = rec.watch(be.fleet)
+            w0 = time.perf_counter()
+            run_experiment(exp, fleet, truth=be.truth, recorder=rec)
+            if rec is not None:
+                rec.close()
+            results.append((time.perf_counter() - w0, rec.inside if rec is not None else 0.0,
+                            rec.message_count if rec is not None else 0))
+        finally:
+            be.fleet.close()
+            be.close()
+    return results[0][0], results[1][0], results[1][1], results[1][2]
 
 
 class _TimedRecorder:
@@ -224,7 +233,8 @@ class _TimedRecorder:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--run", help="also measure on a real run of this experiment (ideal backend)")
+    ap.add_argument("--run", help="also measure on a real run of this experiment")
+    ap.add_argument("--backend", default="sim", choices=("sim", "ideal"), help="backend of --run")
     args = ap.parse_args()
     work = workload()
     tmp = Path(tempfile.mkdtemp(prefix="bench-bag-"))
@@ -263,9 +273,10 @@ def main() -> None:
               f"(inside recorder calls; {100 * frac_diff:.1f} % by difference), "
               f"sim speed {SECONDS / med['loop_bag']:.0f}x real time")
         if args.run:
-            plain, with_bag, inside = run_experiment_cost(args.run, tmp)
-            print(f"real run {args.run} (ideal backend): {plain:.2f} s wall without bag, {with_bag:.2f} s with; "
-                  f"recording = {100 * inside / with_bag:.2f} % of the run's wall time (inside recorder calls)")
+            plain, with_bag, inside, msgs = run_experiment_cost(args.run, args.backend, tmp)
+            print(f"real run {args.run} ({args.backend} backend, {msgs} messages): {plain:.2f} s wall without "
+                  f"bag, {with_bag:.2f} s with; recording = {100 * inside / with_bag:.2f} % of the run's wall "
+                  f"time (inside recorder calls; {100 * (with_bag - plain) / with_bag:.1f} % by difference)")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
