@@ -13,8 +13,14 @@ them without this project. Topics (see ``data/msgs/README.md``):
   ``/<name>/status`` (``VehicleStatus``), ``/guidance/psg`` (``PsgDecision``),
   ``/events/safety`` (``SafetyEvent``), ``/events/infeasible`` (``InfeasibleEvent``);
 - ``/truth/<name>/state`` (``TruthState``) and ``/truth/contacts`` (``Contact``): simulated runs only;
-- ``/run/info`` (``RunInfo``: experiment file text, seed, project version, vehicles, time origin),
-  the first message, and ``/run/end`` (``RunEnd``: how the recording ended), the last.
+- ``/run/info`` (``RunInfo``: experiment file text, seed, project version, vehicles, time origin,
+  clock step), the first message, and ``/run/end`` (``RunEnd``: how the recording ended), the last;
+- ``/run/mocap_times`` (``MocapTimes``): the exact float times of the motion-capture samples (the
+  stamps are them rounded to the ns) and when the run loop saw each, so a replay hands the
+  guidance the very same numbers at the very same moments and reproduces the run bit for bit.
+
+:meth:`BagRecorder.watch` wraps the fleet so that its ``status()`` answers and the origin of its
+events are recorded too (a replay answers with them).
 
 The run's metadata is stored twice, on purpose: in ``/run/info``, which is written and flushed
 to disk when the recorder opens, so a bag whose process was killed still says what it holds
