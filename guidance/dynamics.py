@@ -62,7 +62,8 @@ class Prediction:
 
     Attributes (all numpy arrays, seconds and the scalar coefficients of the module docstring):
 
-    - ``dts`` (T,): step lengths; ``times`` (T+1,): knot times relative to the start, ``times[0] = 0``.
+    - ``dts`` (T,): step lengths; ``times`` (T+1,): knot times relative to the start
+      (``times[0] = 0``).
     - ``gp`` (T+1, T), ``gv`` (T+1, T): position and velocity rows at the knots.
     - ``taus`` (T, Q): offsets of the ``Q = subsamples + 1`` check points inside each step
       (``0, dt_k/s, ..., dt_k``); ``sub_t`` (T, Q): their times relative to the start;
@@ -79,7 +80,7 @@ class Prediction:
 
     @classmethod
     def build(cls, dts: np.ndarray, subsamples: int = 1) -> "Prediction":
-        """Prediction for step lengths ``dts`` (T,) s with ``subsamples >= 1`` sub-intervals per step."""
+        """Prediction for step lengths ``dts`` (T,) s, ``subsamples >= 1`` sub-intervals a step."""
         dts = np.asarray(dts, dtype=float).reshape(-1)
         if dts.size == 0 or not np.all(dts > 0.0) or not np.all(np.isfinite(dts)):
             raise ValueError("step lengths must be a non-empty array of positive numbers (s)")
@@ -92,7 +93,8 @@ class Prediction:
         past = m < k
         gv = np.where(past, dts[None, :], 0.0)
         # Contribution of u_m to p_k: dt_m^2/2 at the end of step m, then dt_m (t_k - t_{m+1}).
-        gp = np.where(past, 0.5 * dts[None, :] ** 2 + dts[None, :] * (times[:, None] - times[None, 1:]), 0.0)
+        later = times[:, None] - times[None, 1:]
+        gp = np.where(past, 0.5 * dts[None, :] ** 2 + dts[None, :] * later, 0.0)
         frac = np.arange(subsamples + 1) / subsamples
         taus = dts[:, None] * frac[None, :]
         sub_t = times[:-1, None] + taus

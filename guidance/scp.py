@@ -47,10 +47,10 @@ QP solved again. A solver's point that violates its own rows is rejected.
 **Infeasibility** never raises: a hard QP that fails (or whose solution fails the check) is
 re-solved with slack (one per step on the avoidance rows, one per axis on the target box, one on
 the room) at a large linear+quadratic penalty (``slack_penalty`` per metre, ten times that on
-avoidance: a plan rather misses its target than closes in on another agent); if that fails too the agent brakes at ``umax`` and
-holds (or keeps its previous plan in MPC). An agent that stays stuck with slack (squeezed between
-two others) is restarted from nominals bent sideways around the conflict. Every remaining case is
-an :class:`InfeasibilityEvent` (agent, time, kind).
+avoidance: a plan rather misses its target than closes in on another agent); if that fails too
+the agent brakes at ``umax`` and holds (or keeps its previous plan in MPC). An agent that stays
+stuck with slack (squeezed between two others) is restarted from nominals bent sideways around the
+conflict. Every remaining case is an :class:`InfeasibilityEvent` (agent, time, kind).
 
 **The SCP loop (Method 2), Gauss-Seidel in priority order.** First every agent is planned without
 avoidance. Then sweeps go through the agents in index order (index 0 has the highest priority).
@@ -349,7 +349,8 @@ class AgentProblem:
         self.h_vel3 = np.broadcast_to(off * s.vmax, (t_count - 1, f_count)).copy()
         # Position rows p_k[a] for k = 1..T: (T*3, n_var), row (k-1)*3 + a.
         eye3 = np.eye(3)
-        self.g_pos = (pred.gp[1:, None, :, None] * eye3[None, :, None, :]).reshape(3 * t_count, n_var)
+        self.g_pos = (pred.gp[1:, None, :, None] * eye3[None, :, None, :]).reshape(
+            3 * t_count, n_var)
         self.pos_t = np.repeat(pred.times[1:], 3)
         self.a_eq = (pred.gv[t_count][None, :, None] * eye3[:, None, :]).reshape(3, n_var)
         # Continuous-time margins (module docstring).

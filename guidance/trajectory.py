@@ -137,9 +137,8 @@ class Trajectory:
         last = (k == self.times.size - 1)[:, None]
         a = np.where(last, 0.0, self.accelerations[k])
         v = np.where(last, 0.0, self.velocities[k] + tau * a)
-        p = np.where(
-            last, self.positions[-1], self.positions[k] + tau * self.velocities[k] + 0.5 * tau**2 * a
-        )
+        moving_p = self.positions[k] + tau * self.velocities[k] + 0.5 * tau**2 * a
+        p = np.where(last, self.positions[-1], moving_p)
         # Before the first knot: the first state itself.
         if np.any(before):
             a = np.where(before[:, None], self.accelerations[0], a)

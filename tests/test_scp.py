@@ -99,7 +99,8 @@ def _psg_iteration(rng, n=200, side=2.5, z=1.0):
     for _ in range(n):
         starts.append(spaced(lambda: rng.uniform(0.3, 5 * side - 0.3, 2), 0.5, starts))
     starts = np.array(starts)
-    cur = (np.minimum(starts[:, 1] // side, 4) * 5 + np.minimum(starts[:, 0] // side, 4)).astype(int)
+    cur = (np.minimum(starts[:, 1] // side, 4) * 5
+           + np.minimum(starts[:, 0] // side, 4)).astype(int)
     mask = np.zeros((5, 5))
     mask[0, :] = mask[4, :] = mask[:, 2] = 1.0
     pi = mask.reshape(-1) / mask.sum()
@@ -213,7 +214,8 @@ def test_start_closer_than_rcol_is_reported_and_resolved():
 
 
 def test_unreachable_target_is_reported_and_the_plan_still_ends_at_rest():
-    s = ScpSettings(umax=2.0, vmax=1.0, dt=0.2, steps=10, room_lo=(-30, -30, 0), room_hi=(30, 30, 3))
+    s = ScpSettings(umax=2.0, vmax=1.0, dt=0.2, steps=10,
+                    room_lo=(-30, -30, 0), room_hi=(30, 30, 3))
     res = plan(np.array([[0.0, 0.0, 1.0]]), np.array([[20.0, 0.0, 1.0]]), None, s)
     ev = [e for e in res.events if e.kind == "unreachable_target"]
     assert len(ev) == 1 and ev[0].agent == 0 and ev[0].time == pytest.approx(2.0)
@@ -227,7 +229,8 @@ def test_unreachable_target_is_reported_and_the_plan_still_ends_at_rest():
 
 def test_infeasible_qp_falls_back_to_braking():
     # Measured at 6 m/s with vmax 1 m/s and umax 2 m/s^2: no plan can respect vmax after one step.
-    s = ScpSettings(umax=2.0, vmax=1.0, dt=0.2, steps=20, room_lo=(-30, -30, 0), room_hi=(30, 30, 3))
+    s = ScpSettings(umax=2.0, vmax=1.0, dt=0.2, steps=20,
+                    room_lo=(-30, -30, 0), room_hi=(30, 30, 3))
     res = plan(np.array([[0.0, 0.0, 1.0, 6.0, 0.0, 0.0]]), np.array([[2.0, 0.0, 1.0]]), None, s)
     ev = [e for e in res.events if e.kind == "fallback_brake"]
     assert len(ev) == 1 and ev[0].agent == 0 and ev[0].time == 0.0

@@ -72,7 +72,8 @@ def test_trajectory_set_matches_each_trajectory():
 def test_splice_flies_old_then_new():
     old = Trajectory.from_inputs(0.0, np.full(5, 0.5), np.zeros(6), np.tile([1.0, 0, 0], (5, 1)))
     t_cut = 1.2
-    new = Trajectory.from_inputs(t_cut, np.full(3, 0.4), old.state(t_cut), np.tile([0, 1.0, 0], (3, 1)))
+    new = Trajectory.from_inputs(t_cut, np.full(3, 0.4), old.state(t_cut),
+                                 np.tile([0, 1.0, 0], (3, 1)))
     flown = old.spliced(new)
     np.testing.assert_allclose(flown.sample(0.7)[0], old.sample(0.7)[0], atol=1e-12)
     np.testing.assert_allclose(flown.sample(1.5)[0], new.sample(1.5)[0], atol=1e-12)
