@@ -15,11 +15,10 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field, replace
-from typing import Callable, Protocol, Sequence
+from dataclasses import dataclass, replace
+from typing import Callable, Protocol
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from guidance.bins import BinGrid
 from guidance.markov import hellinger_distance
@@ -31,13 +30,11 @@ from hil.experiment_config import Experiment, formation_vector
 from hil.bag import BagRecorder, InfeasibleEvent
 from hil.interface import Fleet, FleetError, SafetyEvent, SetpointBatch
 from hil.monitors import EmergencyStop, MonitorVerdict, SafetyMonitor
+from hil.runlog import RunLog
 
-__all__ = ["NEAR_MISS_FACTORS", "RunLog", "RunStopped", "TruthProbe", "run_experiment"]
+__all__ = ["RunResult", "RunStopped", "TruthProbe", "run_experiment"]
 
 log = logging.getLogger(__name__)
-
-NEAR_MISS_FACTORS = (1.0, 1.01, 1.1, 2.0)  # the paper's Fig. 3 thresholds, times Rcol
-
 
 class RunStopped(Exception):
     """The run was stopped before completion (safety event or operator)."""
@@ -57,52 +54,6 @@ class TruthProbe(Protocol):
     def contacts(self) -> list[dict]:
         """Physics contacts so far: dicts with ``time`` s and ``bodies`` (two names)."""
         ...
-
-
-@dataclass
-class RunLog:
-    """Everything the report needs, accumulated as the run goes (flat per tick)."""
-
-    names: tuple[str, ...]
-    rcol: float
-    bars_xy: np.ndarray
-    times: list[float] = field(default_factory=list)
-    setpoints: list[np.ndarray] = field(default_factory=list)  # (N, 3) per tick
-    measured: list[np.ndarray] = field(default_factory=list)  # (N, 3) mocap per tick
-    true: list[np.ndarray] = field(default_factory=list)  # (N, 3) truth per tick (sim only)
-    active: list[np.ndarray] = field(default_factory=list)  # (N,) bool per tick
-    hellinger: list[float] = field(default_factory=list)
-    transitions: list[int] = field(default_factory=list)
-    bin_counts: list[np.ndarray] = field(default_factory=list)
-    near_misses: list[list[int]] = field(default_factory=list)
-    iteration_ends: list[float] = field(default_factory=list)
-    infeasible_events: list[dict] = field(default_factory=list)
-    safety_events: list[dict] = field(default_factory=list)
-    replans: list[dict] = field(default_factory=list)  # time, agent 0 position and plan
-    missed_deadlines: int = 0
-    first_plan_bar_clearance: float = float("inf")  # m, first plan's closest approach to a bar
-    replan_count: int = 0
-    replan_wall_s: list[float] = field(default_factory=list)
-    _iteration_min: np.ndarray | None = None
-
-    def iteration_start(self) -> None:
-        self._iteration_min = np.full(len(self.names), np.inf)
-
-    def observe_positions(self, positions: np.ndarray, active: np.ndarray) -> None:
-        """Update the per-agent closest approach of this PSG iteration (for Fig. 3)."""
-        if self._iteration_min is None:
-            self.iteration_start()
-        idx = np.flatnonzero(active & np.all(np.isfinite(positions), axis=1))
-        if len(idx) < 2:
-            return
-        d, _ = cKDTree(positions[idx]).query(positions[idx], k=2)
-        self._iteration_min[idx] = np.minimum(self._iteration_min[idx], d[:, 1])
-
-    def iteration_end(self, t: float) -> None:
-        m = self._iteration_min if self._iteration_min is not None else np.full(len(self.names), np.inf)
-        self.near_misses.append([int(np.sum(m < f * self.rcol)) for f in NEAR_MISS_FACTORS])
-        self.iteration_ends.append(t)
-        self.iteration_start()
 
 
 class _MocapState:
@@ -233,18 +184,13 @@ class _Run:
         self._read()
         if self.rec is not None:
             self.rec.record_setpoints(t, self.names, batch)
-        self.log.times.append(t)
-        self.log.setpoints.append(batch.positions.copy())
-        self.log.measured.append(self.mocap.p.copy())
-        self.log.active.append(self.active.copy())
         observed = self.mocap.p
         if self.truth is not None:
-            tp = np.asarray(self.truth.positions(), dtype=float)
-            self.log.true.append(tp.copy())
-            observed = tp
+            observed = np.asarray(self.truth.positions(), dtype=float)
             if self.rec is not None:
-                self.rec.record_truth(t, self.names, tp, np.asarray(self.truth.quaternions(), dtype=float))
-        self.log.observe_positions(observed, self.active)
+                self.rec.record_truth(t, self.names, observed,
+                                      np.asarray(self.truth.quaternions(), dtype=float))
+        self.log.tick(t, batch.positions, observed, self.active)
         if self.frame_hook is not None:
             self.frame_hook(t, False)
 

@@ -14,65 +14,22 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from hil import figures
-from hil.experiment import NEAR_MISS_FACTORS, RunResult
+from hil.experiment import RunResult
 from hil.experiment_config import Experiment
+from hil.runlog import NEAR_MISS_FACTORS
 
 __all__ = ["summarise", "write_report", "write_figures"]
 
 log = logging.getLogger(__name__)
 
 
-def _stack(rows: list[np.ndarray], n: int) -> np.ndarray:
-    return np.array(rows, dtype=float).reshape(-1, n, 3) if rows else np.zeros((0, n, 3))
-
-
-def _airborne_mask(positions: np.ndarray, floor: float, active: np.ndarray) -> np.ndarray:
-    """(K, N) True where the vehicle is an active member of the swarm and off the floor."""
-    return active & (positions[:, :, 2] > floor + 0.2)
-
-
-def min_separation(positions: np.ndarray, mask: np.ndarray) -> float:
-    """Smallest distance between two masked vehicles over all ticks, m (inf if never two)."""
-    best = np.inf
-    for p, m in zip(positions, mask):
-        idx = np.flatnonzero(m & np.all(np.isfinite(p), axis=1))
-        if len(idx) < 2:
-            continue
-        d, _ = cKDTree(p[idx]).query(p[idx], k=2)
-        best = min(best, float(d[:, 1].min()))
-    return best
-
-
-def min_bar_clearance(positions: np.ndarray, mask: np.ndarray, bars_xy: np.ndarray) -> float:
-    """Smallest horizontal distance from a masked vehicle to a bar axis, m (inf without bars)."""
-    if len(bars_xy) == 0 or positions.size == 0:
-        return float("inf")
-    d = np.linalg.norm(positions[:, :, None, :2] - bars_xy[None, None, :, :], axis=-1).min(axis=-1)
-    d = np.where(mask, d, np.inf)
-    return float(np.nanmin(d))
-
-
-def summarise(exp: Experiment, result: RunResult, backend: str) -> dict[str, Any]:
+def summarise(exp: Experiment, result: RunResult, backend: str, truth: bool) -> dict[str, Any]:
     """The numbers of ``report.json`` (see the README for each field)."""
     lg = result.log
     n = len(lg.names)
-    sp = _stack(lg.setpoints, n)
-    measured = _stack(lg.measured, n)
-    true = _stack(lg.true, n)
-    observed = true if len(true) else measured
-    active = np.array(lg.active, dtype=bool).reshape(-1, n)
-    floor = 0.0
-    flying = _airborne_mask(observed, floor, active) if len(observed) else np.zeros((0, n), bool)
-    # After the first iteration only: the paper's Fig. 3 counts overlaps of the random start.
-    err = np.linalg.norm(observed - sp, axis=-1) if len(sp) else np.zeros((0, n))
-    err = np.where(flying, err, np.nan)
-    finite = err[np.isfinite(err)]
-    sep = min_separation(observed, flying)
-    clear = min_bar_clearance(observed, flying, lg.bars_xy)
-    final = observed[-1] if len(observed) else np.full((n, 3), np.nan)
+    final = lg.final if lg.final is not None else np.full((n, 3), np.nan)
     report: dict[str, Any] = {
         "experiment": exp.name,
         "source": exp.source,
@@ -82,14 +39,14 @@ def summarise(exp: Experiment, result: RunResult, backend: str) -> dict[str, Any
         "ended_by": result.ended_by,
         "reason": result.reason,
         "duration_s": round(float(result.duration_s), 4),
-        "measured_from": "truth" if len(true) else "motion_capture",
+        "measured_from": "truth" if truth else "motion_capture",
         "vehicles": list(lg.names),
         "rcol_m": exp.planner.rcol,
-        "min_separation_m": _num(sep),
-        "min_bar_clearance_m": _num(clear),
+        "min_separation_m": _num(lg.min_separation),
+        "min_bar_clearance_m": _num(lg.min_bar_clearance),
         "contacts": result.contacts,
-        "max_tracking_error_m": _num(float(finite.max()) if finite.size else float("nan")),
-        "rms_tracking_error_m": _num(float(np.sqrt(np.mean(finite**2))) if finite.size else float("nan")),
+        "max_tracking_error_m": _num(lg.max_error),
+        "rms_tracking_error_m": _num(lg.rms_error),
         "hellinger": [round(float(h), 6) for h in lg.hellinger],
         "transitions": [int(x) for x in lg.transitions],
         "bin_counts": [c.astype(int).tolist() for c in lg.bin_counts],
@@ -103,16 +60,10 @@ def summarise(exp: Experiment, result: RunResult, backend: str) -> dict[str, Any
         "first_plan_bar_clearance_m": _num(lg.first_plan_bar_clearance),
         "final_positions_m": np.round(final, 4).tolist(),
     }
-    if exp.mode in ("scp", "mpc_scp") and len(observed):
+    if exp.mode in ("scp", "mpc_scp") and lg.last_flying is not None:
         goals = np.array(exp.vehicles.goals_m, dtype=float)
-        last_flying = observed[_last_airborne_index(flying)]
-        report["goal_errors_m"] = np.round(np.linalg.norm(last_flying - goals, axis=1), 4).tolist()
+        report["goal_errors_m"] = np.round(np.linalg.norm(lg.last_flying - goals, axis=1), 4).tolist()
     return report
-
-
-def _last_airborne_index(flying: np.ndarray) -> int:
-    rows = np.flatnonzero(flying.any(axis=1))
-    return int(rows[-1]) if len(rows) else -1
 
 
 def _num(x: float) -> float | None:
@@ -125,8 +76,8 @@ def write_figures(exp: Experiment, result: RunResult, out: Path) -> list[Path]:
     lg = result.log
     n = len(lg.names)
     paths: list[Path] = []
-    sp = _stack(lg.setpoints, n)
-    flown = _stack(lg.true, n) if lg.true else _stack(lg.measured, n)
+    sp = np.array(lg.setpoints).reshape(-1, n, 3)
+    flown = np.array(lg.flown).reshape(-1, n, 3)
     clearance = exp.planner.obstacle_radius
     bin_lines = None
     if exp.psg is not None:
@@ -155,14 +106,17 @@ def write_figures(exp: Experiment, result: RunResult, out: Path) -> list[Path]:
     return paths
 
 
-def write_report(exp: Experiment, result: RunResult, backend: str, out: Path,
+def write_report(exp: Experiment, result: RunResult, backend: str, out: Path, truth: bool,
                  extra: dict[str, Any] | None = None, with_figures: bool = True) -> dict[str, Any]:
     """Write ``report.json``, ``report.md`` and the figures into ``out``; return the report."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    report = summarise(exp, result, backend)
+    report = summarise(exp, result, backend, truth)
     if extra:
         report.update(extra)
+    physics = report.get("min_separation_physics_m")
+    if physics is not None and (report["min_separation_m"] is None or physics < report["min_separation_m"]):
+        report["min_separation_m"] = physics  # the physics steps see between the ground ticks
     if with_figures:
         try:
             report["figures"] = [p.name for p in write_figures(exp, result, out)]

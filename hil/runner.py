@@ -122,9 +122,12 @@ def execute(exp: Experiment, backend: str, out: Path, realtime: bool = False, gu
                 extra.update(be.pictures.finish(out))
             except Exception:
                 log.exception("time-lapse or video failed")
+        physics_separation = getattr(be.truth, "min_separation", None)
+        if physics_separation is not None and np.isfinite(physics_separation()):
+            extra["min_separation_physics_m"] = round(float(physics_separation()), 6)
         if isinstance(fleet, PacedFleet):
             extra["realtime_lag_s"] = round(fleet.clock.lag_s, 4)
-        report = write_report(exp, result, backend, out, extra=extra,
+        report = write_report(exp, result, backend, out, truth=be.truth is not None, extra=extra,
                               with_figures=exp.outputs.figures)
         if recorder is not None:
             report["bag"] = "bag"
