@@ -157,49 +157,61 @@ class Estimator:
     def _fuse_unique(self, now, veh, tc, z_p, z_q) -> None:
         c = self.config
         # History slot nearest to each capture time (the history is on the uniform IMU grid).
-        back = np.rint((self._times[self._head] - tc) / self.dt).astype(int)
-        k = (self._head - np.clip(back, 0, self._h - 1)) % self._h
+        back = np.rint((self._times[self._head] - tc) * (1.0 / self.dt)).astype(int)
+        k = (self._head - np.minimum(np.maximum(back, 0), self._h - 1)) % self._h
         found = (back >= 0) & (back < self._h) & (np.abs(self._times[k] - tc) <= 0.5 * self.dt + 1e-9)
-        fresh = tc > self.last_capture[veh]
-        gap = tc - self.last_capture[veh]
+        last = self.last_capture[veh]
+        gap = tc - last
+        fresh = gap > 0.0
         reset = (~self.initialised[veh]) | (gap > c.degraded_after_s)
+        any_reset = bool(reset.any())
         # Too old for the history: usable only as a reset (with the velocity to bring it forward).
-        usable = fresh & (found | reset)
-        self.dropped_old[veh[~usable & fresh]] += 1
-        if not usable.any():
-            return
-        veh, tc, z_p, z_q, k = veh[usable], tc[usable], z_p[usable], z_q[usable], k[usable]
-        found, reset, gap = found[usable], reset[usable], gap[usable]
-        p_then = np.where(found[:, None], self._pbuf[k, veh] + self._offset[veh],
-                          self.position[veh] - self.velocity[veh] * (now - tc)[:, None])
-        r_raw_then = np.where(found[:, None, None], self._rbuf[k, veh], self._r_raw[veh])
+        usable = fresh & (found | reset) if any_reset else fresh & found
+        if not usable.all():
+            self.dropped_old[veh[~usable & fresh]] += 1
+            if not usable.any():
+                return
+            veh, tc, z_p, z_q, k = veh[usable], tc[usable], z_p[usable], z_q[usable], k[usable]
+            found, reset, gap = found[usable], reset[usable], gap[usable]
+        if found.all():
+            p_then = self._pbuf[k, veh] + self._offset[veh]
+            r_raw_then = self._rbuf[k, veh]
+        else:
+            p_then = np.where(found[:, None], self._pbuf[k, veh] + self._offset[veh],
+                              self.position[veh] - self.velocity[veh] * (now - tc)[:, None])
+            r_raw_then = np.where(found[:, None, None], self._rbuf[k, veh], self._r_raw[veh])
         r_then = self._corr[veh] @ r_raw_then
-        r_meas = quat_to_matrix(z_q)
         e_p = z_p - p_then
-        e_r = log_so3(r_meas @ np.transpose(r_then, (0, 2, 1)))  # world frame, estimate -> measurement
+        # world frame, estimate -> measurement
+        e_r = log_so3(quat_to_matrix(z_q) @ np.transpose(r_then, (0, 2, 1)))
 
-        step = np.clip(np.where(np.isfinite(gap), gap, c.max_sample_interval_s), 0.0, c.max_sample_interval_s)
+        step = np.minimum(gap, c.max_sample_interval_s)  # gap > 0 here; inf (first pose) -> cap
         wn = c.position_bandwidth_rad_s
-        kp = np.minimum(2.0 * c.position_zeta * wn * step, 1.0)[:, None]
-        kv = (wn * wn * step)[:, None]
+        kp = np.minimum((2.0 * c.position_zeta * wn) * step, 1.0)[:, None]
+        kv = ((wn * wn) * step)[:, None]
         ka = np.minimum(c.attitude_gain_1_s * step, 1.0)[:, None]
-        kp = np.where(reset[:, None], 1.0, kp)
-        kv = np.where(reset[:, None], 0.0, kv)
-        ka = np.where(reset[:, None], 1.0, ka)
-
+        kb = (c.gyro_bias_gain_1_s2 * step)[:, None]
+        if any_reset:
+            r = reset[:, None]
+            kp = np.where(r, 1.0, kp)
+            kv = np.where(r, 0.0, kv)
+            ka = np.where(r, 1.0, ka)
+            kb = np.where(r, 0.0, kb)
+            first = ~self.initialised[veh]
+            if first.any():
+                self.velocity[veh[first]] = 0.0
+                kv = np.where(first[:, None], 0.0, kv)
         dp = kp * e_p
         self.position[veh] += dp
         self._offset[veh] += dp
         self.velocity[veh] += kv * e_p
-        first = ~self.initialised[veh]
-        self.velocity[veh[first]] = 0.0
         self._corr[veh] = exp_so3(ka * e_r) @ self._corr[veh]
         if c.gyro_bias_gain_1_s2 > 0.0:
-            body_err = np.einsum("nji,nj->ni", r_then, e_r)
-            kb = np.where(reset, 0.0, c.gyro_bias_gain_1_s2 * step)[:, None]
+            body_err = (np.transpose(r_then, (0, 2, 1)) @ e_r[:, :, None])[:, :, 0]
             self.gyro_bias[veh] -= kb * body_err
         self.initialised[veh] = True
-        self.since_gap[veh] = np.where(reset, 1, self.since_gap[veh] + 1)
+        counted = self.since_gap[veh] + 1
+        self.since_gap[veh] = np.where(reset, 1, counted) if any_reset else counted
         self.last_capture[veh] = tc
         lat = now - tc
         self.latency_sum[veh] += lat
