@@ -22,12 +22,13 @@ untimed take-off), the variants interleaved run by run; each is given per wall s
 brackets, per CPU second of this process (steadier when other work shares the cores: on an idle
 machine the two agree). Ratios are medians of the per-run ratios of CPU figures.
 
-Reference, measured on this kind of machine with gym-pybullet-drones (see FIELD-NOTES): 31.8 / 8.6 / 3.5 / 0.71 for 1 / 4 / 10 / 50 drones with 48 Hz control and 7.8 / 2.1 /
-0.85 / 0.17 with 240 Hz control. Measured here (2 shared cores, load 2-3, CPU figures): lab
+Reference, measured on this kind of machine with gym-pybullet-drones (see FIELD-NOTES): 31.8 /
+8.6 / 3.5 / 0.71 for 1 / 4 / 10 / 50 drones with 48 Hz control and 7.8 / 2.1 / 0.85 / 0.17 with
+240 Hz control. Measured here (2 shared cores, load 2-3, CPU figures): lab
 7.6 / 5.1 / 5.7 / 3.2 / 0.97 for 1 / 4 / 10 / 50 / 200 vehicles; with the camera 6.2 / 5.3 /
 4.1 / 2.6 / 0.91; PyBullet alone 559 / 165 / 67 / 13 / 2.9.
 
-Run: ``python bench/testbed.py`` (about a minute on 2 cores); ``--sizes 1 4`` for a quick look.
+Run: ``python bench/testbed.py`` (a few minutes on 2 busy cores); ``--sizes 1 4`` for a quick look.
 """
 
 from __future__ import annotations
