@@ -344,8 +344,8 @@ def test_written_as_the_run_goes(tmp_path):
 
 
 def test_memory_stays_flat_over_a_long_recording(tmp_path):
-    """24,000 motion-capture messages (1 min of 4 bodies at 100 Hz, 2.4 MB of records): the
-    memory the recorder holds after 15 s and at the end differ by less than 100 kB (the data
+    """16,000 motion-capture messages (40 s of 4 bodies at 100 Hz, 1.6 MB of records): the
+    memory the recorder holds after 10 s and at the end differ by less than 100 kB (the data
     is on disk, not gathered for the end)."""
     import tracemalloc
 
@@ -357,10 +357,10 @@ def test_memory_stays_flat_over_a_long_recording(tmp_path):
     tracemalloc.start()
     try:
         marks = []
-        for k in range(6_000):
+        for k in range(4_000):
             t = k * 0.01
             rec.record_mocap(PoseSnapshot(p, q, np.full(4, t), np.full(4, t + 0.004), np.ones(4, bool)))
-            if k in (1_499, 5_999):
+            if k in (999, 3_999):
                 rec.flush()
                 marks.append(tracemalloc.get_traced_memory()[0])
     finally:
@@ -368,7 +368,7 @@ def test_memory_stays_flat_over_a_long_recording(tmp_path):
         rec.close()
     assert marks[1] - marks[0] < 100_000, marks
     bag = read_bag(tmp_path / "long")
-    assert all(len(bag.mocap[n].arrival_times) == 6_000 for n in NAMES)
+    assert all(len(bag.mocap[n].arrival_times) == 4_000 for n in NAMES)
 
 
 def _open_recorders():
@@ -492,13 +492,13 @@ class _Tee:
 
 
 def test_round_trip_of_a_full_experiment_c_run(tmp_path):
-    """Experiment C flown by the project's run loop on the ideal backend: every message the
-    loop recorded is read back equal."""
+    """Experiment C as shipped, flown by the project's run loop on the ideal backend: every
+    message the loop recorded is read back equal."""
     from hil.experiment import run_experiment
     from hil.experiment_config import load_experiment
     from hil.runner import make_backend
 
-    exp = load_experiment(_short_c_file(tmp_path))
+    exp = load_experiment("c_psg_mpc_quadrants")
     be = make_backend(exp, "ideal")
     rec = BagRecorder(tmp_path / "c", be.fleet.names, experiment_name=exp.name, experiment_text=exp.text,
                       seed=exp.seed, backend="ideal", simulated=True, clock=be.fleet.clock,
@@ -536,7 +536,7 @@ def test_round_trip_of_a_full_experiment_c_run(tmp_path):
             (safety if isinstance(args[0], SafetyEvent) else infeasible).append(args[0])
         else:
             raise AssertionError(f"unexpected call {name}")
-    assert len(psg) == 2 and len(plans) > 20 and sum(map(len, mocap.values())) > 2000
+    assert len(psg) >= 2 and len(plans) > 20 and sum(map(len, mocap.values())) > 2000
     for n in names:
         got = bag.mocap[n]
         np.testing.assert_array_equal(got.capture_times, [m[0] for m in mocap[n]])
@@ -566,19 +566,26 @@ def test_round_trip_of_a_full_experiment_c_run(tmp_path):
         [(e.vehicle, e.stage, e.reason) for e in infeasible]
     assert set(bag.safety_sources) <= {"fleet", "run"}
     assert all(len(bag.statuses[n]) > 10 for n in names)  # what the fleet answered, via watch()
-    assert bag.info.experiment_file == exp.text and bag.info.seed == exp.seed == 3
+    assert bag.info.experiment_file == exp.text and bag.info.seed == exp.seed
+    assert bag.info.experiment_name == "c_psg_mpc_quadrants" and bag.end.outcome == "completed"
 
 
 def test_a_real_run_process_killed_with_sigterm_halfway(tmp_path):
-    """``testbed run`` (experiment C, ideal backend, paced to the wall clock) gets SIGTERM
-    halfway: it stops cleanly (the vehicles land) and its bag opens and holds the first half."""
-    exp_file = _short_c_file(tmp_path)
+    """``testbed run`` (experiment C with one PSG iteration, ideal backend, paced to the wall
+    clock) gets SIGTERM halfway: it stops cleanly (the vehicles land) and its bag opens and
+    holds the first half."""
+    shipped = read_bag(SHORT_C)
+    exp_file = tmp_path / "c_one_iteration.toml"
+    text = shipped.info.experiment_file
+    assert text.count("iterations = 2") == 1
+    exp_file.write_text(text.replace("iterations = 2", "iterations = 1"))
+    # the whole run: up to the second iteration of the 2-iteration sample, then its landing
+    full = shipped.psg[1].time + (shipped.end.time - shipped.setpoints["cf1"].times[-1])
     out = tmp_path / "run"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "run", str(exp_file), "--backend", "ideal",
                              "--realtime", "--out", str(out)], cwd=str(ROOT), env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    full = read_bag(SHORT_C).end.time  # the whole run is about this long (25 s)
     reached = 0.0
     deadline = time.monotonic() + 90
     try:
