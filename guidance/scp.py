@@ -498,7 +498,7 @@ class _AgentOutcome:
     slack: bool
     normals: np.ndarray | None = None
     selected: np.ndarray | None = None
-    norm_steps: tuple[np.ndarray, np.ndarray] | None = None
+    norm_steps: tuple[np.ndarray, ...] | None = None
     avoid_active: bool = True
 
 
@@ -527,16 +527,13 @@ def _qp(prob: AgentProblem, p_mat: np.ndarray, q_vec: np.ndarray, g: np.ndarray,
 
 def _check_basic(prob: AgentProblem, x0: np.ndarray, u: np.ndarray, lo: np.ndarray,
                  hi: np.ndarray, soft: bool) -> bool:
-    """Rest at the end, room and terminal conditions of a solution (slack allowed on room and
-    target when ``soft``). The norm bounds are checked by the caller."""
+    """Rest at the end and the terminal box of a solution (slack allowed on the target when
+    ``soft``). The norm bounds and the room are checked by the caller."""
     p, v = prob.knots(x0, u)
     if np.any(np.abs(v[-1]) > 1e-6):
         return False
     if soft:
         return True
-    pos = p[1:].reshape(-1)
-    if np.any(pos > prob.room_hi + _TOL) or np.any(pos < prob.room_lo - _TOL):
-        return False
     return bool(np.all(p[-1] <= hi + _TOL) and np.all(p[-1] >= lo - _TOL))
 
 
@@ -552,7 +549,8 @@ def solve_agent(
     t0: float = 0.0,
     init: np.ndarray | None = None,
     previous: Trajectory | None = None,
-    norm_steps: tuple[np.ndarray, np.ndarray] | None = None,
+    norm_steps: tuple[np.ndarray, ...] | None = None,
+    margin: float | None = None,
 ) -> _AgentOutcome:
     """Solve Problem 2 for one agent from state ``x0`` (6,) into the box ``lo``..``hi`` (3,),
     avoiding ``others`` linearised about ``nominal`` check points (T, Q, 3). Never raises for an
@@ -569,14 +567,10 @@ def solve_agent(
     x0 = np.asarray(x0, dtype=float)
     p0, v0 = x0[:3], x0[3:]
     events: list[InfeasibilityEvent] = []
-    # Room rows that the agent can reach at all (speed <= max(vmax, |v0|) everywhere).
-    speed = max(s.vmax, float(np.linalg.norm(v0)))
+    # Room rows (one per knot, axis and side) are written lazily like the norm rows.
     base = np.tile(p0, t_count) + prob.pos_t * np.tile(v0, t_count)
-    reach = prob.pos_t * speed + 1e-9
     hi_room = prob.room_hi - base
     lo_room = base - prob.room_lo
-    keep_hi = hi_room <= reach
-    keep_lo = lo_room <= reach
     end_lo = np.maximum(lo, prob.end_lo)
     end_hi = np.minimum(hi, prob.end_hi)
     if np.any(end_lo > end_hi):
@@ -588,10 +582,8 @@ def solve_agent(
                                          "target_outside_room", 0.0, "target clipped to room"))
     g_end = prob.g_pos[-3:]
     base_t = base[-3:]
-    g_fixed = np.vstack([g_end, -g_end, prob.g_pos[keep_hi], -prob.g_pos[keep_lo]])
-    h_fixed = np.concatenate([end_hi - base_t, base_t - end_lo, hi_room[keep_hi],
-                              lo_room[keep_lo]])
-    n_room = int(keep_hi.sum() + keep_lo.sum())
+    g_fixed = np.vstack([g_end, -g_end])
+    h_fixed = np.concatenate([end_hi - base_t, base_t - end_lo])
     h_vel_all = prob.h_vel3 - np.einsum("fa,a->f", prob.nrm, v0)[None, :]
     a_eq, b_eq = prob.a_eq, -v0
 
@@ -601,8 +593,9 @@ def solve_agent(
             nominal = prob.hold_points(p0)
         d_nom = _relative(nominal, others)
         normals = _normals(d_nom, others, others.radius, agent)
+        pad = s.avoid_margin if margin is None else margin
         near = (np.einsum("msqi,msqi->msq", d_nom, d_nom).min(axis=2)
-                < (others.radius + s.avoid_margin) ** 2)
+                < (others.radius + pad) ** 2)
         selected = near & others.active
     else:
         normals = np.zeros((0, prob.S, 3))
@@ -625,21 +618,26 @@ def solve_agent(
     if norm_steps is None:
         acc0 = np.zeros(t_count, bool)
         vel0 = np.zeros(t_count - 1, bool)
+        rhi0 = np.zeros(3 * t_count, bool)
+        rlo0 = np.zeros(3 * t_count, bool)
     else:
-        acc0, vel0 = (np.array(x, bool) for x in norm_steps)
+        acc0, vel0, rhi0, rlo0 = (np.array(x, bool) for x in norm_steps)
     solves = 0
     for soft in (False, True):
         sel = selected.copy()
-        acc_on, vel_on = acc0.copy(), vel0.copy()
+        acc_on, vel_on, rhi_on, rlo_on = acc0.copy(), vel0.copy(), rhi0.copy(), rlo0.copy()
         x = None
         for _round in range(12):
             g_av, h_av, k_av = avoid_rows(sel)
+            g_room = np.vstack([prob.g_pos[rhi_on], -prob.g_pos[rlo_on]])
+            h_room = np.concatenate([hi_room[rhi_on], lo_room[rlo_on]])
+            n_room = h_room.size
             g_acc = prob.g_acc3[acc_on].reshape(-1, n_var)
             h_acc = prob.h_acc3[acc_on].reshape(-1)
             g_vel = prob.g_vel3[vel_on].reshape(-1, n_var)
             h_vel = h_vel_all[vel_on].reshape(-1)
-            g = np.vstack([g_fixed, g_acc, g_vel, g_av])
-            h = np.concatenate([h_fixed, h_acc, h_vel, h_av])
+            g = np.vstack([g_fixed, g_room, g_acc, g_vel, g_av])
+            h = np.concatenate([h_fixed, h_room, h_acc, h_vel, h_av])
             if not soft:
                 x = _qp(prob, prob.p_mat, prob.q_vec, g, h, a_eq, b_eq, init)
                 solves += 1
@@ -674,7 +672,14 @@ def solve_agent(
                 u = x[:n_var].reshape(t_count, 3)
                 slack = x[n_var:]
             # Bounds in true norms; add the polytope rows where they are exceeded.
-            _, v = prob.knots(x0, u)
+            p_k, v = prob.knots(x0, u)
+            pos = p_k[1:].reshape(-1)
+            room_slack = slack[-1] if soft else 0.0
+            hi_bad = pos > prob.room_hi + room_slack + _TOL
+            lo_bad = pos < prob.room_lo - room_slack - _TOL
+            if np.any(hi_bad & rhi_on) or np.any(lo_bad & rlo_on):
+                x = None  # the solver's point violates its own rows
+                break
             acc_bad = np.linalg.norm(u, axis=1) > s.umax * (1 + _NORM_RTOL)
             vel_bad = np.linalg.norm(v[1:-1], axis=1) > s.vmax * (1 + _NORM_RTOL)
             acc_bad_new = acc_bad & ~acc_on
@@ -682,9 +687,12 @@ def solve_agent(
             if np.any(acc_bad & acc_on) or np.any(vel_bad & vel_on):
                 x = None  # the solver's point violates its own rows
                 break
-            added = bool(np.any(acc_bad_new) or np.any(vel_bad_new))
+            added = bool(np.any(acc_bad_new) or np.any(vel_bad_new) or np.any(hi_bad)
+                         or np.any(lo_bad))
             acc_on |= acc_bad_new
             vel_on |= vel_bad_new
+            rhi_on |= hi_bad
+            rlo_on |= lo_bad
             if not _check_basic(prob, x0, u, end_lo, end_hi, soft):
                 x = None
                 break
@@ -704,7 +712,7 @@ def solve_agent(
             x = None
         if x is None:
             continue
-        steps_used = (acc_on, vel_on)
+        steps_used = (acc_on, vel_on, rhi_on, rlo_on)
         if not soft:
             # No avoidance row binds: the plan is the optimum without avoidance, and certified,
             # so it is also the optimum of the non-convex problem (no SCP iteration needed).
@@ -815,7 +823,7 @@ def _scp_loop(
             events.append(InfeasibilityEvent(int(j), t0, "start_conflict", float(db[j, b]),
                                              f"starts {db[j, b]:.3f} m from bar {b}"))
 
-    norm_steps: list[tuple[np.ndarray, np.ndarray] | None] = [None] * n
+    norm_steps: list[tuple[np.ndarray, ...] | None] = [None] * n
     last_rows: list[tuple[np.ndarray, np.ndarray] | None] = [None] * n
     agent_iters = np.zeros(n, dtype=int)
     # Initial plans without avoidance (agents already at rest inside their target: U = 0).
@@ -897,13 +905,16 @@ def _scp_loop(
         """Inner SCP iterations of agent j against the (fixed) plans of the agents it avoids."""
         nonlocal solves
         out, change = None, 0.0
-        for _it in range(s.max_iters):
+        for it in range(s.max_iters):
             if oth is None:
                 break
+            # Late iterations move little: write half-spaces only near the nominal (missed pairs
+            # are still added by the certificate).
+            margin = None if it == 0 else min(s.avoid_margin, max(0.15, 3.0 * change))
             out = solve_agent(prob, x0, lo[j], hi[j], oth, nominal[j], agent=j, t0=t0,
                               init=u_all[j].reshape(-1),
                               previous=None if previous is None else previous[j],
-                              norm_steps=norm_steps[j])
+                              norm_steps=norm_steps[j], margin=margin)
             if out.norm_steps is not None:
                 norm_steps[j] = out.norm_steps
             last_rows[j] = (None if out.normals is None
