@@ -167,6 +167,31 @@ def test_exactly_symmetric_swap_on_a_circle():
     assert np.linalg.norm(p[-1] - goals, axis=1).max() <= 0.05
 
 
+@pytest.mark.parametrize("seed", range(5))
+def test_random_crossings_keep_rcol_between_samples(seed):
+    # Five agents, random starts and goals 2-3 m apart in a small room, fast steps (dt 0.4 s):
+    # the continuous trajectories (10 ms) keep Rcol although the samples are 0.4 s apart.
+    rng = np.random.default_rng(100 + seed)
+    def spread(count):
+        pts = []
+        while len(pts) < count:
+            p = rng.uniform(-2.0, 2.0, 2)
+            if all(np.linalg.norm(p - q) >= 0.6 for q in pts):
+                pts.append(p)
+        return np.column_stack([np.array(pts), np.full(count, 1.0)])
+    starts, goals = spread(5), spread(5)
+    s = ScpSettings(umax=2.0, vmax=1.5, rcol=0.35, dt=0.4, steps=20,
+                    room_lo=(-2.5, -2.5, 0.0), room_hi=(2.5, 2.5, 2.0))
+    res = plan(starts, goals, None, s)
+    assert res.slack_agents == ()
+    _, p, v, a = _sampled(res.trajectories, 9.0)
+    assert _min_pair(p) >= 0.35
+    assert np.linalg.norm(v, axis=2).max() <= 1.5 * (1 + 1e-6)
+    assert np.linalg.norm(a, axis=2).max() <= 2.0 * (1 + 1e-6)
+    assert np.all(p >= np.array(s.room_lo) - 1e-9) and np.all(p <= np.array(s.room_hi) + 1e-9)
+    assert np.linalg.norm(p[-1] - goals, axis=1).max() <= 0.05
+
+
 # --- the parts --------------------------------------------------------------------------------
 @pytest.mark.parametrize("faces,rings", [(3, 2), (8, 2), (12, 4), (24, 6)])
 def test_polytope_is_inscribed_in_the_ball(faces, rings):
