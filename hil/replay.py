@@ -18,8 +18,13 @@ subjects (``<subject>_<segment>`` if a subject has several segments).
 experiment file stored in the bag it flies the run loop (``hil.experiment.run_experiment``) with
 the logged seed on the replayed fleet, writes ``report.json``/``report.md``/figures with the
 lead's ``hil.report.write_report``, records the replay's own bag and compares its setpoints and
-PSG decisions with the logged ones (``replay.json``). A bag without an experiment (a foreign
-bag) gets the report fields derivable from the bag itself (:func:`bag_report`).
+PSG decisions with the logged ones (``replay.json``). ``--experiment EXP`` flies any experiment
+on any bag (the guidance on a lab's recorded flight, open loop: the log does not answer the
+setpoints). A bag without an experiment (a foreign bag) otherwise gets the report fields
+derivable from the bag itself (:func:`bag_report`).
+
+A run paced to the wall clock (``--realtime``, or hardware) replays on its logged timeline, but
+not bit for bit: its clock jumped with the planning time, which a replay does not spend.
 """
 
 from __future__ import annotations
@@ -576,28 +581,45 @@ def _bag_figures(bag: Bag, out: Path) -> list[str]:
     return [p.name for p in paths]
 
 
-def _rerun(bag: Bag, out: Path, with_figures: bool) -> dict[str, Any]:
-    """Fly the bag's experiment with its seed on the replayed fleet; report and compare."""
+def _rerun(bag: Bag, out: Path, with_figures: bool, experiment: str | None = None,
+           seed: int | None = None) -> dict[str, Any]:
+    """Fly an experiment on the replayed fleet and report: the bag's own (its stored text and
+    seed), or ``experiment`` (a shipped name or a TOML path) on any bag, e.g. a lab's recorded
+    flight. Compares the setpoints and PSG decisions with the logged ones (``replay.json``)."""
     from hil.bag import BagRecorder
     from hil.experiment import run_experiment
     from hil.experiment_config import load_experiment
     from hil.report import write_report
 
     info = bag.info
-    assert info is not None
-    exp_file = out / f"{info.experiment_name or 'experiment'}.toml"
-    exp_file.write_text(info.experiment_file, encoding="utf-8")
-    exp = load_experiment(exp_file, seed=info.seed)
+    if experiment is None:
+        assert info is not None
+        exp_file = out / f"{info.experiment_name or 'experiment'}.toml"
+        exp_file.write_text(info.experiment_file, encoding="utf-8")
+        exp = load_experiment(exp_file, seed=info.seed if seed is None else seed)
+    else:
+        exp = load_experiment(experiment, seed=seed)
+    names = None
+    if experiment is not None:
+        subjects = tuple(bag.mocap)
+        if all(n in bag.mocap for n in exp.names):
+            names = exp.names
+        elif len(subjects) != len(exp.names):
+            raise BagError(f"{bag.path}: experiment {exp.name} flies {len(exp.names)} vehicles "
+                           f"{list(exp.names)}; the bag has motion capture of {list(subjects)}")
+        else:
+            log.warning("%s: flying %s's vehicles %s as the bag's subjects %s", bag.path, exp.name,
+                        list(exp.names), list(subjects))
     sink = SetpointLog()
-    fleet = ReplayFleet(bag, sink=sink)
-    truth = ReplayTruth(bag, fleet) if info.simulated and bag.truth else None
+    fleet = ReplayFleet(bag, names=names, sink=sink)
+    truth = ReplayTruth(bag, fleet) if info is not None and info.simulated and bag.truth else None
     replay_bag = out / "replay_bag"
     if replay_bag.exists():
         shutil.rmtree(replay_bag)
-    rec = BagRecorder(replay_bag, fleet.names, experiment_name=info.experiment_name,
-                      experiment_text=info.experiment_file, seed=info.seed, backend="replay",
-                      simulated=truth is not None, clock=fleet.clock, clock_step_s=info.clock_step_s,
-                      handle_signals=False)
+    rec = BagRecorder(replay_bag, fleet.names, experiment_name=exp.name, experiment_text=exp.text,
+                      seed=exp.seed, backend="replay", simulated=truth is not None, clock=fleet.clock,
+                      clock_step_s=info.clock_step_s if info is not None else 0.0,
+                      time_origin_ns=bag.time_origin_ns, handle_signals=False)  # the bag's own stamps
     try:
         result = run_experiment(exp, rec.watch(fleet), truth=truth, recorder=rec)
     finally:
@@ -609,15 +631,17 @@ def _rerun(bag: Bag, out: Path, with_figures: bool) -> dict[str, Any]:
     comparison = {"setpoints": sp.as_dict(), "psg": psg,
                   "setpoints_identical": sp.identical(), "psg_identical": psg["all_identical"] or not bag.psg}
     (out / "replay.json").write_text(json.dumps(comparison, indent=2, default=float) + "\n")
-    extra = {"replayed_from": str(bag.path), "original_backend": info.backend,
+    extra = {"replayed_from": str(bag.path), "original_backend": info.backend if info else "foreign",
              "replay": {"setpoints_identical": comparison["setpoints_identical"],
                         "psg_identical": comparison["psg_identical"],
                         "max_setpoint_difference_m": float(sp.max_position_error_m)}}
-    return write_report(exp, result, "replay", out, extra=extra, with_figures=with_figures)
+    return write_report(exp, result, "replay", out, truth=truth is not None, extra=extra,
+                        with_figures=with_figures)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """``testbed replay BAG [--out DIR] [--no-rerun] [--no-figures] [--check]``."""
+    """``testbed replay BAG [--out DIR] [--experiment EXP] [--seed N] [--no-rerun] [--no-figures]
+    [--check] [--recover]``."""
     parser.add_argument("bag", help="a ROS 2 MCAP bag (directory or .mcap file)")
     parser.add_argument("--out", help="output folder (default: <bag>-replay next to the bag)")
     parser.add_argument("--no-rerun", action="store_true",
@@ -628,6 +652,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "from the logged ones")
     parser.add_argument("--recover", action="store_true",
                         help="read every complete chunk of a bag that was never closed")
+    parser.add_argument("--experiment",
+                        help="fly this experiment (shipped name or TOML path) on the bag instead of "
+                             "the bag's own: e.g. the guidance on a lab's recorded vicon_bridge flight")
+    parser.add_argument("--seed", type=int, help="override the seed")
 
 
 def run_command(args: argparse.Namespace) -> int:
@@ -649,7 +677,9 @@ def run_command(args: argparse.Namespace) -> int:
         print(f"testbed replay: {src}: no motion-capture topic /vicon/<subject>/<segment> "
               f"(TransformStamped) to replay; topics found: {found}")
         return 2
-    can_rerun = bag.info is not None and bool(bag.info.experiment_file.strip()) and not args.no_rerun
+    experiment = getattr(args, "experiment", None)
+    can_rerun = not args.no_rerun and (experiment is not None or (
+        bag.info is not None and bool(bag.info.experiment_file.strip())))
     if can_rerun:
         try:
             import hil.experiment  # noqa: F401  (the run loop)
@@ -657,7 +687,14 @@ def run_command(args: argparse.Namespace) -> int:
             print(f"note: no run loop to re-fly the experiment ({err}); reporting from the bag only")
             can_rerun = False
     if can_rerun:
-        report = _rerun(bag, out, with_figures=not args.no_figures)
+        from drones.config import ConfigError
+
+        try:
+            report = _rerun(bag, out, with_figures=not args.no_figures, experiment=experiment,
+                            seed=getattr(args, "seed", None))
+        except (BagError, ConfigError) as err:
+            print(f"testbed replay: {err}")
+            return 2
         rp = report["replay"]
         print(f"replayed {src} -> {out}: setpoints identical: {rp['setpoints_identical']}, "
               f"PSG decisions identical: {rp['psg_identical']}, largest setpoint difference "

@@ -336,5 +336,45 @@ def test_replaying_the_shipped_bag_of_c_reproduces_its_decisions(tmp_path):
     cmp = _replay_and_compare(SHIPPED / "c_psg_mpc_short", original, out, exact=False)
     assert cmp["psg"]["all_identical"] and cmp["psg"]["identical"] == 2
     again = json.loads((out / "report.json").read_text())
-    for key in ("hellinger", "transitions", "bin_counts", "min_separation_m", "final_positions_m", "measured_from"):
+    # (not min_separation_m: a simulated run's report takes it from every physics step, which
+    # the bag does not hold; the replay measures it at the ground ticks)
+    for key in ("hellinger", "transitions", "bin_counts", "final_positions_m", "measured_from"):
         assert again[key] == original[key], key
+
+
+def test_the_guidance_flies_on_a_labs_recorded_flight(tmp_path):
+    """``testbed replay LAB_BAG --experiment a_scp_four_bars``: experiment A's planner and run
+    loop on a vicon_bridge bag of four hovering vehicles (open loop: the log does not follow the
+    setpoints). The plan goes to the goals; the tracking error is the start-goal distance."""
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    ty = store.types
+    start = {"cf1": (1.6, 1.6), "cf2": (-1.6, 1.6), "cf3": (-1.6, -1.6), "cf4": (1.6, -1.6)}
+    with Writer(tmp_path / "hover", version=8, storage_plugin=StoragePlugin.MCAP) as w:
+        conns = {n: w.add_connection(f"/vicon/{n}/{n}", "geometry_msgs/msg/TransformStamped", typestore=store)
+                 for n in start}
+        for k in range(6000):  # 60 s at 100 Hz: 1 s on the floor, a 1 s climb to 1 m, hover
+            cap = T0_NS + k * 10_000_000
+            z = min(1.0, max(0.0, (k - 100) / 100))
+            for n, (x, y) in start.items():
+                msg = ty["geometry_msgs/msg/TransformStamped"](
+                    header=ty["std_msgs/msg/Header"](
+                        stamp=ty["builtin_interfaces/msg/Time"](sec=cap // 10**9, nanosec=cap % 10**9), frame_id="world"),
+                    child_frame_id=f"vicon/{n}/{n}",
+                    transform=ty["geometry_msgs/msg/Transform"](
+                        translation=ty["geometry_msgs/msg/Vector3"](x, y, z),
+                        rotation=ty["geometry_msgs/msg/Quaternion"](0.0, 0.0, 0.0, 1.0)))
+                w.write(conns[n], cap + 3_000_000, store.serialize_cdr(msg, "geometry_msgs/msg/TransformStamped"))
+    out = tmp_path / "out"
+    assert run_command(_args(tmp_path / "hover", out, "--experiment", "a_scp_four_bars", "--no-figures")) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["ended_by"] == "completed" and report["replans"] == 1
+    assert report["measured_from"] == "motion_capture" and report["original_backend"] == "foreign"
+    assert report["max_tracking_error_m"] == pytest.approx(math.hypot(3.2, 3.2), abs=0.02)
+    cmp = json.loads((out / "replay.json").read_text())
+    assert all(v["logged"] == 0 and v["replayed"] > 500 for v in cmp["setpoints"]["per_vehicle"].values())
+    again = read_bag(out / "replay_bag")
+    assert [p.vehicle for p in again.plans] == ["cf1", "cf2", "cf3", "cf4"]
+    np.testing.assert_allclose(again.plans[0].positions[-1], (-1.6, -1.6, 1.0), atol=0.06)  # to its goal
+    # an experiment whose vehicles the bag does not have is refused clearly
+    _foreign_bag(tmp_path / "lab")
+    assert run_command(_args(tmp_path / "lab", tmp_path / "o4", "--experiment", "a_scp_four_bars")) == 2
