@@ -330,9 +330,12 @@ class ReplayFleet:
                 times = np.array([h[0] for h in hist])
                 k = int(np.searchsorted(times, now + _DELIVERY_TOL_S, side="right")) - 1
                 if k >= 0:
-                    st = hist[k][1]
-                    out.append(VehicleStatus(name, st.link, st.armed, st.in_air, st.mode,
-                                             float(age[i]), st.healthy))
+                    t_logged, st = hist[k]
+                    if abs(t_logged - now) <= _DELIVERY_TOL_S:  # asked when the run asked: its answer
+                        out.append(st)
+                    else:  # between the logged answers: the last one, with the age as it is now
+                        out.append(VehicleStatus(name, st.link, st.armed, st.in_air, st.mode,
+                                                 float(age[i]), st.healthy))
                     continue
             # No logged status (a foreign bag, or recorded without BagRecorder.watch): what a
             # PX4-like vehicle would say, judged from its motion capture.

@@ -87,11 +87,14 @@ def test_replay_fleet_has_exactly_the_fleet_surface():
     def public(cls) -> set[str]:
         return {n for n, _ in inspect.getmembers(cls) if not n.startswith("_")}
 
-    assert public(ReplayFleet) == public(Fleet)
-    for name in public(Fleet):
-        a, b = getattr(Fleet, name), getattr(ReplayFleet, name)
-        if callable(a):
-            assert list(inspect.signature(a).parameters) == list(inspect.signature(b).parameters), name
+    from hil.bag import _WatchedFleet  # what BagRecorder.watch(fleet) returns
+
+    for cls in (ReplayFleet, _WatchedFleet):
+        assert public(cls) == public(Fleet), cls
+        for name in public(Fleet):
+            a, b = getattr(Fleet, name), getattr(cls, name)
+            if callable(a):
+                assert list(inspect.signature(a).parameters) == list(inspect.signature(b).parameters), name
 
 
 def test_replaying_a_closed_loop_flight_reproduces_its_setpoints_and_decisions(recorded, tmp_path):
