@@ -50,7 +50,9 @@ the room) at a large linear+quadratic penalty (``slack_penalty`` per metre, ten 
 avoidance: a plan rather misses its target than closes in on another agent); if that fails too
 the agent brakes at ``umax`` and holds (or keeps its previous plan in MPC). An agent that stays
 stuck with slack (squeezed between two others) is restarted from nominals bent sideways around the
-conflict. Every remaining case is an :class:`InfeasibilityEvent` (agent, time, kind).
+conflict; one that cannot enter a wide target box (its near edge lined with agents at rest) aims at
+the free point of the box closest to where it got to. Every remaining case is an
+:class:`InfeasibilityEvent` (agent, time, kind).
 
 **The SCP loop (Method 2), Gauss-Seidel in priority order.** First every agent is planned without
 avoidance. Then sweeps go through the agents in index order (index 0 has the highest priority).
@@ -975,6 +977,48 @@ def _scp_loop(
         boxes[j] = region(p_best)
         return out, change, oth
 
+    def retarget(j: int, x0: np.ndarray, oth: _Others, start_pts: np.ndarray,
+                 out: _AgentOutcome, change: float):
+        """The target box is wide but its reachable part is taken (e.g. a bin whose near edge is
+        lined with agents already at rest): aim at a free point of the box instead, the closest
+        to where the plan ended, and keep it if the plan then needs no slack."""
+        tol = s.goal_tolerance / math.sqrt(3.0)
+        wide = hi[j] - lo[j]
+        if np.max(wide[:2]) < 2.0 * s.rcol:
+            return out, change, oth
+        agents = oth.label[oth.label >= 0]
+        ends = pts[agents, -1, 1] if agents.size else np.zeros((0, 3))
+        bars = -1 - oth.label[oth.label < 0]
+        end_now = pts[j, -1, 1]
+        gx = np.linspace(lo[j, 0], hi[j, 0], 9)
+        gy = np.linspace(lo[j, 1], hi[j, 1], 9)
+        cand = np.stack(np.meshgrid(gx, gy, indexing="ij"), axis=-1).reshape(-1, 2)
+        cand = np.column_stack([cand, np.full(len(cand), np.clip(end_now[2], lo[j, 2], hi[j, 2]))])
+        free = np.ones(len(cand), bool)
+        clear = s.rcol + float(np.max(prob.infl_agent)) + 0.1
+        if ends.size:
+            free &= np.min(np.linalg.norm(cand[:, None] - ends[None], axis=2), axis=1) >= clear
+        if bars.size:
+            dxy = np.linalg.norm(cand[:, None, :2] - bars_xy[bars][None], axis=2)
+            free &= np.all(dxy >= bars_r[bars][None] + 0.1, axis=1)
+        order_c = np.argsort(np.linalg.norm(cand - end_now, axis=1))
+        keep = (lo[j].copy(), hi[j].copy(), u_all[j].copy(), pts[j].copy(), out, change, oth)
+        for c in [cand[i] for i in order_c if free[i]][:3]:
+            lo[j], hi[j] = c - tol, c + tol
+            # Linearise about a fresh plan to the new point, not about the stuck one.
+            free_plan = solve_agent(prob, x0, lo[j], hi[j], None, agent=j, t0=t0)
+            nominal[j] = prob.points(x0, free_plan.u)
+            o2, c2, oth2 = run_inner(j, x0, oth, start_pts)
+            if o2 is not None and not o2.slack:
+                log.debug("SCP agent %d: target moved to the free point %s of its box", j, c)
+                return o2, c2, oth2
+            u_all[j], pts[j] = keep[2], keep[3]
+        lo[j], hi[j] = keep[0], keep[1]
+        u_all[j], pts[j] = keep[2], keep[3]
+        nominal[j] = pts[j].copy()
+        boxes[j] = region(pts[j])
+        return keep[4], keep[5], keep[6]
+
     dirty = active.copy()
     sweeps = 0
     converged = False
@@ -1009,6 +1053,9 @@ def _scp_loop(
             if oth is not None and out.slack and any(e.kind == "collision_slack"
                                                      for e in out.events):
                 out, change, oth = rescue(j, x0, oth, start_pts, out, change)
+            if oth is not None and out.slack and any(e.kind == "unreachable_target"
+                                                     for e in out.events):
+                out, change, oth = retarget(j, x0, oth, start_pts, out, change)
             if oth is None:
                 dirty[j] = False
                 continue

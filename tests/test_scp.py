@@ -192,6 +192,28 @@ def test_random_crossings_keep_rcol_between_samples(seed):
     assert np.linalg.norm(p[-1] - goals, axis=1).max() <= 0.05
 
 
+def test_200_agents_into_whole_bins():
+    # The same PSG iteration with the bins themselves as targets (as PSG-MPC flies it): agents
+    # may rest anywhere in their bin (a flight band 0.5-1.5 m), which lines up arrivals along the
+    # near edges; the planner must still get everyone in without slack.
+    starts, goals, _ = _psg_iteration(np.random.default_rng(7))
+    side = 2.5
+    cell = np.minimum(goals[:, :2] // side, 4)
+    lo = np.column_stack([cell * side, np.full(200, 0.5)])
+    hi = np.column_stack([(cell + 1) * side, np.full(200, 1.5)])
+    s = ScpSettings(umax=2.0, vmax=4.0, rcol=0.25, dt=0.5, steps=20,
+                    room_lo=(-0.5, -0.5, 0.0), room_hi=(13.0, 13.0, 3.0))
+    res = plan(starts, (lo, hi), None, s)
+    assert res.slack_agents == () and res.converged
+    ends = np.array([tr.final_position for tr in res.trajectories])
+    assert np.all(ends >= lo - 1e-6) and np.all(ends <= hi + 1e-6)
+    ts = TrajectorySet(res.trajectories)
+    iu = np.triu_indices(200, 1)
+    worst = min(float(np.linalg.norm(p[iu[0]] - p[iu[1]], axis=1).min())
+                for p in (ts.sample(t)[0] for t in np.arange(0.0, 10.0 + DT_CHECK / 2, DT_CHECK)))
+    assert worst >= 0.25
+
+
 # --- the parts --------------------------------------------------------------------------------
 @pytest.mark.parametrize("faces,rings", [(3, 2), (8, 2), (12, 4), (24, 6)])
 def test_polytope_is_inscribed_in_the_ball(faces, rings):
