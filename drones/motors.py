@@ -23,7 +23,8 @@ class Motors:
     """The rotor speeds of N vehicles, each following its command with a first-order lag.
 
     ``speeds`` (N, 4) rad/s is the state. :meth:`step` advances it by ``dt`` with the exact
-    discretisation of ``tau dw/dt = w_cmd - w`` (commands clipped to the speed limits).
+    discretisation of ``tau dw/dt = w_cmd - w`` (commands clipped to the speed limits). Rotors
+    marked in ``failed`` (N, 4) bool spin down to 0 whatever the command (a dead motor).
     """
 
     def __init__(self, model: QuadrotorModel, n: int, speeds: np.ndarray | None = None) -> None:
@@ -34,6 +35,14 @@ class Motors:
         self._lo = model.rotor_speed_min_rad_s
         self._hi = model.rotor_speed_max_rad_s
         self._alpha_dt = None  # cached (dt, alpha)
+        # (N, 4) bool: rotors that have failed (fault rehearsal): they spin down and give no thrust
+        self.failed = np.zeros((self.n, 4), dtype=bool)
+        self._any_failed = False
+
+    def fail(self, vehicle: int, rotor: int) -> None:
+        """Rotor ``rotor`` of vehicle ``vehicle`` stops for good (a dead motor or ESC)."""
+        self.failed[vehicle, rotor] = True
+        self._any_failed = True
 
     def step(self, commands: np.ndarray, dt: float, powered: np.ndarray | None = None) -> np.ndarray:
         """Advance the rotor speeds by ``dt`` s towards ``commands`` (N, 4) rad/s; returns speeds.
@@ -46,6 +55,8 @@ class Motors:
         target = np.minimum(np.maximum(commands, self._lo), self._hi)
         if powered is not None:
             target = np.where(powered[:, None], target, 0.0)
+        if self._any_failed:
+            target = np.where(self.failed, 0.0, target)
         self.speeds += self._alpha_dt[1] * (target - self.speeds)
         return self.speeds
 

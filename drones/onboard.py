@@ -29,6 +29,11 @@ Modes (``MODE_NAMES``), as a PX4 pilot knows them:
   degraded it becomes ``failsafe_land`` (a descent like ``land``, which continues even if poses
   return; the operator can then command ``hold``).
 - ``killed``: motors off at once (emergency stop); ``arm`` again only at rest.
+
+Failure detector (PX4's ``FD_FAIL_R``/``FD_FAIL_P`` with flight termination): a flying vehicle
+whose estimated tilt exceeds ``failure_tilt_rad`` (a dead motor, a collision) has its motors
+stopped (``killed``) and reports a ``vehicle_lost`` event. Vehicles listed in
+:attr:`Onboard.arm_refusals` (index -> reason) refuse to arm (a failed pre-arm check).
 """
 
 from __future__ import annotations
@@ -83,6 +88,11 @@ class OnboardConfig:
     idle_speed_fraction: float = field(
         default=0.1, metadata=spec(ge=0.0, lt=1.0, doc="armed idle rotor speed / max"))
     max_takeoff_altitude_m: float = field(default=10.0, metadata=spec(gt=0.0, le=100.0, unit="m"))
+    mocap_gate_m: float = field(default=0.3, metadata=spec(
+        gt=0.0, le=100.0, unit="m", doc="innovation gate: a pose this far from the estimate is "
+        "rejected (unless the estimator is degraded)"))
+    failure_tilt_rad: float = field(default=1.05, metadata=spec(
+        gt=0.3, le=3.2, unit="rad", doc="tilt beyond which a flying vehicle is terminated"))
 
 
 class Onboard:
@@ -125,6 +135,9 @@ class Onboard:
         self._idle = self.config.idle_speed_fraction * model.rotor_speed_max_rad_s
         self._pending: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         self.events: list[tuple[float, int, str, str]] = []  # (time, vehicle, kind, detail)
+        self.arm_refusals: dict[int, str] = {}  # vehicle index -> why it refuses to arm
+        self._rejecting = np.zeros(n, dtype=bool)  # the last pose of each vehicle was rejected
+        self._cos_fail = float(np.cos(self.config.failure_tilt_rad))
 
     # --- status ---
     @property
@@ -169,7 +182,9 @@ class Onboard:
         speed = np.linalg.norm(self.estimator.velocity, axis=1)
         for i in np.flatnonzero(sel):
             if self.mode[i] in (Mode.DISARMED, Mode.KILLED):
-                if degraded[i]:
+                if int(i) in self.arm_refusals:
+                    refused[int(i)] = self.arm_refusals[int(i)]
+                elif degraded[i]:
                     refused[int(i)] = "no fresh motion-capture pose"
                 elif self.mode[i] == Mode.KILLED and speed[i] > 0.2:
                     refused[int(i)] = "killed and still moving"
@@ -250,10 +265,33 @@ class Onboard:
         self.sp_time[v] = self.time
 
     def receive_mocap(self, vehicles, capture_times, positions, quaternions) -> None:
-        """Motion-capture poses that arrived (fused at the next :meth:`step`)."""
+        """Motion-capture poses that arrived (fused at the next :meth:`step`).
+
+        A pose that is not finite, or (estimator healthy) farther than ``mocap_gate_m`` from the
+        estimate brought back to its capture time, is rejected, as PX4's EKF2 gates vision
+        innovations; the first rejection of a run is reported (``mocap_rejected``). Rejected long
+        enough, the estimator degrades, and the next pose resets it.
+        """
         if len(vehicles):
-            self._pending.append((np.asarray(vehicles, dtype=int), np.asarray(capture_times, float),
-                                  np.asarray(positions, float), np.asarray(quaternions, float)))
+            v, tc = np.asarray(vehicles, dtype=int), np.asarray(capture_times, float)
+            p, q = np.asarray(positions, float), np.asarray(quaternions, float)
+            est = self.estimator
+            finite = np.isfinite(p).all(axis=1) & np.isfinite(q).all(axis=1) & np.isfinite(tc)
+            with np.errstate(invalid="ignore"):
+                then = est.position[v] - est.velocity[v] * (self.time - tc)[:, None]
+                far = np.linalg.norm(p - then, axis=1) > self.config.mocap_gate_m
+            ok = finite & ~(far & ~est.degraded(self.time)[v])
+            if not ok.all():
+                for k in np.flatnonzero(~ok):
+                    i = int(v[k])
+                    if not self._rejecting[i]:
+                        self._event(i, "mocap_rejected", "pose not finite" if not finite[k] else
+                                    f"pose {np.linalg.norm(p[k] - then[k]):.2f} m from the estimate")
+                    self._rejecting[i] = True
+                v, tc, p, q = v[ok], tc[ok], p[ok], q[ok]
+            self._rejecting[v] = False
+            if len(v):
+                self._pending.append((v, tc, p, q))
 
     # --- the loop ---
     def step(self, now: float, gyro: np.ndarray, accel: np.ndarray) -> np.ndarray:
@@ -278,6 +316,16 @@ class Onboard:
         mode = self.mode
         est = self.estimator
         degraded = est.degraded(now)
+        # Failure detector: tilted beyond the limit while flying -> flight termination.
+        flying = _FLYING[mode]
+        if flying.any():
+            r22 = est.rotation[:, 2, 2]  # cosine of the tilt
+            fallen = flying & (r22 < self._cos_fail)
+            for i in np.flatnonzero(fallen):
+                mode[i] = Mode.KILLED
+                tilt = float(np.degrees(np.arccos(np.clip(r22[i], -1.0, 1.0))))
+                self._event(i, "vehicle_lost", f"failure detector: tilt {tilt:.0f} deg beyond "
+                            f"{np.degrees(c.failure_tilt_rad):.0f} deg, motors stopped")
         # Motion capture lost while flying (not while landing): hold dead-reckoned position.
         lose = degraded & _CAN_LOSE[mode]
         if lose.any():

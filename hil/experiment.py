@@ -64,11 +64,15 @@ class _MocapState:
         self.p = np.full((n, 3), np.nan)
         self.v = np.zeros((n, 3))
         self.t = np.full(n, -np.inf)
+        self._seen = np.full(n, -np.inf)  # capture time of the newest sample, used or not
         self._a = smoothing
 
     def update(self, positions: np.ndarray, capture_times: np.ndarray, valid: np.ndarray) -> np.ndarray:
-        """Take a snapshot; return the rows that carry a new sample."""
-        new = valid & (capture_times > self.t)
+        """Take a snapshot; return the rows that carry a new sample (a non-finite one is
+        returned, for the log, but not used: the safety monitor reports it)."""
+        fresh = valid & (capture_times > self._seen)
+        self._seen[fresh] = capture_times[fresh]
+        new = fresh & np.all(np.isfinite(positions), axis=1)
         seen = new & np.isfinite(self.t)
         if seen.any():
             dt = (capture_times[seen] - self.t[seen])[:, None]
@@ -76,7 +80,7 @@ class _MocapState:
             self.v[seen] = self._a * self.v[seen] + (1.0 - self._a) * v
         self.p[new] = positions[new]
         self.t[new] = capture_times[new]
-        return np.flatnonzero(new)
+        return np.flatnonzero(fresh)
 
     def state(self, now: float) -> np.ndarray:
         """(N, 6) position and velocity predicted to ``now`` (at most 0.1 s ahead)."""
@@ -154,6 +158,9 @@ class _Run:
             i = self.names.index(ev.vehicle) if ev.vehicle in self.names else None
             if i is not None and self.active[i]:
                 self.active[i] = False
+                if ev.kind == "vehicle_lost" and self.exp.mode == "psg_mpc":
+                    log.warning("%s lost: PSG goes on without it", ev.vehicle)
+                    return  # the swarm repairs the formation without the lost agent
                 others = tuple(nm for j, nm in enumerate(self.names) if self.active[j])
                 if others:
                     self.fleet.hold(others)
@@ -346,17 +353,20 @@ class _Run:
             self._replan(t, boxes, final)
             self._fly(duration + self.exp.settle_s, lambda tt: self._replan(tt, boxes, final),
                       self.exp.mpc.replan_period, f"PSG iteration {it}/{psg.iterations}")
+            idx = np.flatnonzero(self.active)  # without the agents lost during the iteration
             end_bins = grid.bin_of(self.mocap.p[idx])
             counts = np.bincount(end_bins[end_bins >= 0], minlength=grid.n_bins)
             self.log.bin_counts.append(counts)
-            self.log.transitions.append(int(np.sum(end_bins != cur_active)))
+            self.log.transitions.append(int(np.sum(end_bins != current[idx])))
             self.log.hellinger.append(float(hellinger_distance(pi, counts / max(1, len(idx)))))
             self.log.iteration_end(self.clock.now())
             if self.frame_hook is not None:
                 self.frame_hook(self.clock.now(), True)
             log.info("PSG iteration %d: Hellinger %.3f, %d transitions", it,
                      self.log.hellinger[-1], self.log.transitions[-1])
-            if self.log.hellinger[-1] <= psg.stop_below:
+            # reached: as close as the active agents can get (fewer after a loss)
+            if psg.stop_below >= 0 and self.log.hellinger[-1] <= max(
+                    psg.stop_below, _best_hellinger(pi, len(idx)) + 1e-9):
                 log.info("formation reached after %d iterations", it)
                 break
 
@@ -408,6 +418,20 @@ class _Run:
                 break
             self.clock.sleep(0.1)
             self._read()
+
+
+def _best_hellinger(pi: np.ndarray, n: int) -> float:
+    """The smallest Hellinger distance to ``pi`` that ``n`` agents can reach (0 for n -> inf;
+    3 agents in 4 uniform bins: 0.366): the best counts, one agent at a time to the bin of the
+    largest gain of sum sqrt(pi c) (optimal for that separable concave sum)."""
+    counts = np.zeros(len(pi))
+    if n <= 0:
+        return 1.0
+    for _ in range(min(n, 10 * len(pi))):  # beyond that the bound is ~0 anyway
+        counts[np.argmax(np.sqrt(pi * (counts + 1)) - np.sqrt(pi * counts))] += 1
+    if n > 10 * len(pi):
+        return 0.0
+    return float(hellinger_distance(pi, counts / n))
 
 
 @dataclass

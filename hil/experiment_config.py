@@ -40,6 +40,7 @@ from guidance.scp import ScpSettings
 from hil.mavsdk import MavsdkConfig
 from hil.monitors import MonitorConfig
 from testbed.camera import CameraConfig
+from testbed.faults import FaultsConfig
 from testbed.radio import RadioConfig
 from testbed.vicon import ViconConfig
 from testbed.world import BarConfig, RoomConfig
@@ -180,12 +181,14 @@ class Experiment:
     outputs: OutputsConfig = OutputsConfig()
     hardware: HardwareConfig = HardwareConfig()
     monitor: MonitorConfig = MonitorConfig()
+    faults: FaultsConfig = FaultsConfig()  # [faults]: rehearsal on the simulation backend
     source: str = field(default="<memory>", init=False, compare=False)
     text: str = field(default="", init=False, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.mode == "psg_mpc" and self.psg is None:
             raise ValueError("mode 'psg_mpc' needs a [psg] section")
+        self.faults.check_vehicles(self.names)
         if self.mode in ("scp", "mpc_scp") and not self.vehicles.goals_m:
             raise ValueError(f"mode {self.mode!r} needs vehicles.goals_m (one goal per vehicle)")
         lo, hi = np.array(self.room.lo_m), np.array(self.room.hi_m)

@@ -1,6 +1,8 @@
 """The simulation backend of an experiment: the PyBullet lab (``hil.sim``) built from its file.
 
-The lab gets the experiment's room, bars, vehicles, VICON and radio; the ground side streams at
+The lab gets the experiment's room, bars, vehicles, VICON, radio and scheduled faults
+(``[faults]``, :mod:`testbed.faults`; the planner's QP back end is wrapped for the run when
+the faults list solver failures); the ground side streams at
 the experiment's setpoint rate and geofences to its room. The room camera (``[outputs.camera]``)
 renders the time-lapse and the video, on the lab's own physics client.
 """
@@ -13,6 +15,7 @@ from hil.experiment_config import Experiment
 from hil.safety import GeofenceConfig
 from hil.sim import SimConfig, SimFleet
 from testbed.camera import Camera
+from testbed.faults import SolverFaults
 from testbed.lab import Lab, LabConfig
 from testbed.timelapse import RunPictures
 from testbed.truth import Truth
@@ -51,7 +54,7 @@ def lab_config(exp: Experiment) -> LabConfig:
     )
     world = WorldConfig(vehicle=exp.vehicles.model, room=exp.room, bars=exp.bars, vehicles=starts,
                         history_every=0)
-    return LabConfig(world=world, vicon=exp.vicon, radio=exp.radio)
+    return LabConfig(world=world, vicon=exp.vicon, radio=exp.radio, faults=exp.faults)
 
 
 def make_sim(exp: Experiment, gui: bool = False):
@@ -75,4 +78,7 @@ def make_sim(exp: Experiment, gui: bool = False):
         pictures = RunPictures(camera, list(lab.body_ids.values()),
                                exposures=out.timelapse_exposures, video_speedup=out.video_speedup,
                                timelapse=out.timelapse, video=out.video)
-    return Backend(fleet=fleet, truth=SimTruth(lab.truth), pictures=pictures, close=lambda: None)
+    solver_faults = SolverFaults(exp.faults.solver, exp.planner.solver, clock=lambda: lab.time,
+                                 rng=np.random.default_rng([exp.seed, 0x5F417])).install()
+    return Backend(fleet=fleet, truth=SimTruth(lab.truth), pictures=pictures,
+                   close=solver_faults.uninstall)

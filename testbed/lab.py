@@ -37,6 +37,10 @@ Data flow of one :meth:`Lab.step` at time ``t`` (the state after the previous st
 
 Cameras that are due render first, showing the state at ``t``, stamped ``t``.
 
+Fault rehearsal (``LabConfig.faults``, :mod:`testbed.faults`): the VICON and both radio links
+get their scheduled faults; a motor failure stops one rotor at its time (``lab.injected`` lists
+what was applied); an arm refusal makes that vehicle's autopilot refuse to arm.
+
 Commands (arm, take-off, land, hold, kill) are acknowledged MAVLink commands on a real vehicle,
 retried until answered; here they act at once and return the vehicle's answer. Only the setpoint
 stream and forwarded poses cross the lossy, late radio. Randomness: one ``numpy.random.Generator``
@@ -59,6 +63,7 @@ from drones.estimator import EstimatorConfig
 from drones.imu import Imu, ImuConfig
 from drones.onboard import Onboard, OnboardConfig
 from testbed.camera import Camera, CameraConfig, Frame
+from testbed.faults import FaultsConfig, RadioFaults, ViconFaults
 from testbed.radio import RadioConfig, RadioLink
 from testbed.truth import Truth
 from testbed.vicon import Vicon, ViconConfig, ViconSamples
@@ -85,6 +90,7 @@ class LabConfig:
     # mount: real vehicles never match their parameter file). The integrator takes up the error.
     onboard_mass_scale: float = field(default=1.0, metadata=spec(ge=0.5, le=1.5))
     cameras: tuple[CameraConfig, ...] = ()
+    faults: FaultsConfig = field(default_factory=FaultsConfig)  # scheduled fault rehearsal
 
 
 @dataclass(frozen=True)
@@ -143,10 +149,22 @@ class Lab:
             believed = dataclasses.replace(self.model, mass_kg=self.model.mass_kg * c.onboard_mass_scale)
         self.onboard = Onboard(believed, self.n, dt, controller, c.estimator, c.onboard)
         self.imu = Imu(self.n, dt, c.imu, r_imu)
-        self.vicon = Vicon(c.vicon, self.n, r_vicon, names=self.names)
-        self.radio = RadioLink(c.radio, self.n, r_radio, names=self.names)
-        self.mocap_link = (RadioLink(c.radio, self.n, r_mocap, names=self.names)
+        vicon_faults = radio_faults = mocap_faults = None
+        self._motor_failures: list[tuple[float, int, int]] = []
+        if c.faults:  # own generators, spawned after the others: a fault-free run is unchanged
+            r_fv, r_fr, r_fm = rng.spawn(3)
+            vicon_faults = ViconFaults(c.faults, self.names, r_fv)
+            radio_faults = RadioFaults(c.faults, self.names, r_fr)
+            mocap_faults = RadioFaults(c.faults, self.names, r_fm, reorder=False)
+            index = {name: i for i, name in enumerate(self.names)}
+            self.onboard.arm_refusals = {index[a.vehicle]: a.reason for a in c.faults.arm_refusals}
+            self._motor_failures = sorted((m.time_s, index[m.vehicle], m.rotor)
+                                          for m in c.faults.motor_failures)
+        self.vicon = Vicon(c.vicon, self.n, r_vicon, names=self.names, faults=vicon_faults)
+        self.radio = RadioLink(c.radio, self.n, r_radio, names=self.names, faults=radio_faults)
+        self.mocap_link = (RadioLink(c.radio, self.n, r_mocap, names=self.names, faults=mocap_faults)
                            if c.forward_mocap_by_radio else None)
+        self.injected: list[tuple[float, str, str]] = []  # faults applied to the vehicles
         self.cameras = [Camera(self.world.client_id, cc, name=f"camera{i}") for i, cc in enumerate(c.cameras)]
         self._index = {name: i for i, name in enumerate(self.names)}
         n = self.n
@@ -200,6 +218,11 @@ class Lab:
         self._deliver(t)
         gyro, accel = self.imu.measure(world.rotations, world.angular_velocities, world.accelerations)
         commands = onboard.step(t, gyro, accel)
+        while self._motor_failures and self._motor_failures[0][0] <= t:
+            _, i, rotor = self._motor_failures.pop(0)
+            world.motors.fail(i, rotor)
+            self.injected.append((t, self.names[i], f"rotor {rotor} failed"))
+            log.warning("fault rehearsal: rotor %d of %s failed at %.2f s", rotor, self.names[i], t)
         world.step(commands, onboard.armed)
 
     def advance_to(self, t: float) -> None:

@@ -9,7 +9,9 @@ Every packet the ground sends (setpoints, commands, forwarded motion-capture pos
 - loss bursts per vehicle (interference, a vehicle behind an obstacle): a Poisson process of
   ``burst_rate_hz`` with exponentially distributed durations of mean ``burst_mean_s``, during which
   every packet to that vehicle is lost (a Gilbert-Elliott channel in continuous time);
-- scheduled ``outages`` of one vehicle's link for fault rehearsal (start inclusive, end exclusive).
+- scheduled ``outages`` of one vehicle's link for fault rehearsal (start inclusive, end exclusive);
+- scheduled loss windows of a :class:`testbed.faults.RadioFaults` given as ``faults`` (which
+  also delays and reorders the packets sent in its reorder windows); it has its own generator.
 
 Order: a real link to one vehicle (one radio address, one serial stream, one UDP socket over a
 single WiFi hop) delivers packets in the order sent, so by default a packet never overtakes an
@@ -111,7 +113,7 @@ class RadioLink:
     """Packets from the ground to ``n_vehicles`` vehicles (see the module docstring)."""
 
     def __init__(self, config: RadioConfig, n_vehicles: int, rng: np.random.Generator,
-                 names: Sequence[str] | None = None) -> None:
+                 names: Sequence[str] | None = None, faults=None) -> None:
         if n_vehicles < 1:
             raise ValueError(f"n_vehicles must be >= 1, got {n_vehicles}")
         if names is not None and len(names) != n_vehicles:
@@ -127,6 +129,7 @@ class RadioLink:
         self._last_delivery = np.full(self.n_vehicles, -math.inf)
         self._last_send = -math.inf
         self._outages = [self._resolve(o) for o in config.outages]
+        self.faults = faults if faults is not None and faults.active else None
         self._burst_start = np.full(self.n_vehicles, math.inf)
         self._burst_end = np.full(self.n_vehicles, math.inf)
         if config.burst_rate_hz > 0.0:
@@ -160,6 +163,8 @@ class RadioLink:
                     self.config.burst_mean_s)
             if self._burst_start[vehicle] <= t < self._burst_end[vehicle]:
                 return True
+        if self.faults is not None and self.faults.down(t, vehicle):
+            return True
         return any(v == vehicle and s <= t < e for v, s, e in self._outages)
 
     def send(self, t: float, vehicle: int, payload: Any) -> bool:
@@ -174,11 +179,15 @@ class RadioLink:
         # fixed draw order per packet, lost or not
         lost = self._rng.random() < cfg.loss_probability
         jitter = self._rng.uniform(-cfg.jitter_s, cfg.jitter_s) if cfg.jitter_s > 0.0 else 0.0
-        if lost or self.link_down(t, vehicle):
+        faults = self.faults
+        if lost or self.link_down(t, vehicle) or (faults is not None and faults.lose(t, vehicle)):
             self.lost[vehicle] += 1
             return False
         when = t + cfg.latency_s + jitter
-        if not cfg.reorder:
+        extra = faults.extra_delay(t) if faults is not None else 0.0
+        if extra > 0.0:  # a reorder window: late, and free to overtake or be overtaken
+            when += extra
+        elif not cfg.reorder:
             when = max(when, self._last_delivery[vehicle])
             self._last_delivery[vehicle] = when
         d = Delivery(int(vehicle), payload, float(t), float(when))

@@ -28,6 +28,10 @@ bridge such as ``vicon_bridge``). This module reproduces what the ground side se
   (start inclusive, end exclusive). A whole frame may also be lost (``frame_loss_probability``),
   and a body outside the tracked volume (``volume_min``/``volume_max``, when given) is not seen.
 
+- **scheduled faults**: a :class:`testbed.faults.ViconFaults` given as ``faults`` hides bodies
+  (blackouts of one or all, dropout bursts), adds latency to the frames of a window, and
+  corrupts single frames (marker swaps, offsets, NaN poses); it draws from its own generator.
+
 Defaults match a well-set-up lab. Merriaux et al., "A Study of Vicon System Positioning
 Performance", Sensors 17(7):1591, 2017: static mean absolute error 0.15 mm, variability below
 0.025 mm, dynamic error below 2 mm; the default 0.5 mm standard deviation is the moving-body
@@ -74,7 +78,8 @@ _EPS_T = 1e-9  # s: tolerance when comparing simulated times built from sums of 
 class ViconBlackout:
     """No poses of one vehicle for ``start_s <= t < end_s`` (fault rehearsal).
 
-    ``vehicle`` is the body's index, or its name when the :class:`Vicon` is given names.
+    ``vehicle`` is the body's index, or its name when the :class:`Vicon` is given names, or
+    ``"*"`` for every body.
     """
 
     vehicle: int | str
@@ -201,7 +206,7 @@ class Vicon:
     """Simulated motion capture of ``n_bodies`` rigid bodies (see the module docstring)."""
 
     def __init__(self, config: ViconConfig, n_bodies: int, rng: np.random.Generator,
-                 names: tuple[str, ...] | list[str] | None = None) -> None:
+                 names: tuple[str, ...] | list[str] | None = None, faults=None) -> None:
         if n_bodies < 1:
             raise ValueError(f"n_bodies must be >= 1, got {n_bodies}")
         if names is not None and len(names) != n_bodies:
@@ -218,6 +223,8 @@ class Vicon:
         self._last_t = -math.inf
         self._queue: deque[ViconSamples] = deque()
         self._blackouts = self._resolve_blackouts(config.blackouts)
+        # scheduled fault rehearsal (testbed.faults.ViconFaults), consulted at each frame
+        self.faults = faults if faults is not None and faults.active else None
         self.frames_captured = 0
         self.samples_published = 0
         # occlusion bursts: per body the current or next burst [start, end)
@@ -231,6 +238,9 @@ class Vicon:
     def _resolve_blackouts(self, blackouts: tuple[ViconBlackout, ...]) -> np.ndarray:
         rows = []
         for b in blackouts:
+            if b.vehicle == "*":
+                rows.extend((i, b.start_s, b.end_s) for i in range(self.n_bodies))
+                continue
             if isinstance(b.vehicle, str):
                 if self.names is None or b.vehicle not in self.names:
                     raise ValueError(f"blackout of unknown vehicle {b.vehicle!r}; "
@@ -305,17 +315,24 @@ class Vicon:
         dp = rng.standard_normal((self.n_bodies, 3)) * cfg.position_noise_m
         dr = rng.standard_normal((self.n_bodies, 3)) * cfg.attitude_noise_rad
         visible = ~(dropped | self.occluded(t))
+        faults = self.faults
+        if faults is not None:
+            visible &= ~faults.hidden(t)
         if cfg.volume_min is not None:
             visible &= np.all((p >= cfg.volume_min) & (p <= cfg.volume_max), axis=1)
         if frame_lost or not visible.any():
             return 0
-        arrival = max(t + cfg.latency_s + jitter, self._last_arrival)
+        extra = faults.extra_latency(t) if faults is not None else 0.0
+        arrival = max(t + cfg.latency_s + jitter + extra, self._last_arrival)
         self._last_arrival = arrival
         idx = np.flatnonzero(visible)
         qm = quat_multiply(q[idx], small_rotation(dr[idx]))
         qm /= np.linalg.norm(qm, axis=1, keepdims=True)
         m = len(idx)
-        self._queue.append(ViconSamples(idx, p[idx] + dp[idx], qm, np.full(m, float(t)),
+        pm = p[idx] + dp[idx]
+        if faults is not None:
+            faults.corrupt(t, idx, pm, qm)
+        self._queue.append(ViconSamples(idx, pm, qm, np.full(m, float(t)),
                                         np.full(m, arrival)))
         self.samples_published += m
         return m
