@@ -56,7 +56,7 @@ import time
 import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Sequence
+from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 from rosbags.rosbag2 import Writer
@@ -192,16 +192,20 @@ def _full_msgdef(store: Typestore, msgtype: str, own_text: str | None) -> tuple[
 
 class _StampedDoubles:
     """Fast CDR encoding of a message whose header comes first and whose last fields are
-    ``n`` float64 (TransformStamped, Setpoint, TruthState): a template serialized once by the
-    typestore, with the stamp and the doubles patched in. Checked against the typestore."""
+    ``n`` float64 (TransformStamped, Setpoint, TruthState, MocapTimes): a template serialized
+    once by the typestore, with the stamp and the doubles patched in. ``make(ns, values)``
+    builds the message; the encoding is checked against the typestore's on test values."""
 
-    def __init__(self, store: Typestore, msgtype: str, template_msg: Any, n: int) -> None:
-        raw = bytes(store.serialize_cdr(template_msg, msgtype))
+    def __init__(self, store: Typestore, msgtype: str, make: Callable[[int, np.ndarray], Any], n: int) -> None:
+        raw = bytes(store.serialize_cdr(make(0, np.zeros(n)), msgtype))
         if raw[:2] != b"\x00\x01" or (len(raw) - 8 * n - 4) % 8:
             raise BagError(f"unexpected CDR layout for {msgtype}")
         self.prefix = raw[:4]
         self.middle = raw[12 : len(raw) - 8 * n]
         self.n = n
+        ns, vals = 1_234_567_890_123, np.arange(n) * 1.25 - 0.5
+        if self.pack(ns, vals.astype("<f8").tobytes()) != bytes(store.serialize_cdr(make(ns, vals), msgtype)):
+            raise BagError(f"the fast CDR encoding of {msgtype} disagrees with the typestore's")
 
     def pack(self, stamp_ns: int, values: bytes) -> bytes:
         sec, nsec = divmod(stamp_ns, _NS)
@@ -561,16 +565,14 @@ class BagRecorder:
                 and self._writer.compression_mode != CompressionMode.MESSAGE
             self._label_cache: dict[tuple[str, ...], list[int]] = {}
             self._times_templates: dict[int, _StampedDoubles] = {}
-            self._fast_tf = _StampedDoubles(
-                self._store, _T, self._tf_msg(0, "x", np.zeros(7)), 7)
-            self._fast_sp = _StampedDoubles(
-                self._store, _SETPOINT, self._setpoint_msg(0, np.zeros(10)), 10)
+            self._fast_tf = _StampedDoubles(self._store, _T, lambda ns, v: self._tf_msg(ns, "x", v), 7)
+            self._fast_sp = _StampedDoubles(self._store, _SETPOINT, self._setpoint_msg, 10)
             self._fast_truth = {
-                n: _StampedDoubles(self._store, _TRUTH, self._truth_msg(0, n, np.zeros(13)), 13)
+                n: _StampedDoubles(self._store, _TRUTH, lambda ns, v, n=n: self._truth_msg(ns, n, v), 13)
                 for n in (self._names if self._simulated else ())
             }
             self._tf_middle = {
-                n: _StampedDoubles(self._store, _T, self._tf_msg(0, n, np.zeros(7)), 7).middle
+                n: _StampedDoubles(self._store, _T, lambda ns, v, n=n: self._tf_msg(ns, n, v), 7).middle
                 for n in self._names
             }
             self._tf_out = {n: (self._conns[f"/vicon/{n}/{n}"], self._fast_tf.prefix, self._tf_middle[n])
@@ -1011,9 +1013,11 @@ class BagRecorder:
         """The CDR template of a MocapTimes message of ``k`` samples (cached per ``k``)."""
         tpl = self._times_templates.get(k)
         if tpl is None:
-            msg = self._store.types[_MOCAP_TIMES](header=_stamp(self._store, 0),
-                                                  samples=np.zeros(4 * k, dtype=np.float64))
-            tpl = self._times_templates[k] = _StampedDoubles(self._store, _MOCAP_TIMES, msg, 4 * k)
+            def make(ns: int, v: np.ndarray) -> Any:
+                return self._store.types[_MOCAP_TIMES](header=_stamp(self._store, ns),
+                                                       samples=np.asarray(v, dtype=np.float64))
+
+            tpl = self._times_templates[k] = _StampedDoubles(self._store, _MOCAP_TIMES, make, 4 * k)
         return tpl
 
     def _check_vehicle(self, name: str) -> None:
