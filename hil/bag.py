@@ -457,9 +457,9 @@ class BagRecorder:
 
     ``path`` is the bag directory to create (it must not exist); ``names`` are the vehicles in
     the order of every array the run loop passes. ``experiment_text`` is the experiment file's
-    text, ``seed`` the run's seed. ``time_origin_ns`` is the bag time of fleet-clock t = 0:
-    0 for simulated runs (ROS sim time starts at 0), ``time.time_ns()`` at fleet start on
-    hardware. ``clock`` (optional) stamps ``/run/info`` and ``/run/end``; ``clock_step_s`` is
+    text, ``seed`` the run's seed. ``time_origin_ns`` is the bag time of fleet-clock t = 0; by
+    default 0 for simulated runs (ROS sim time starts at 0) and the wall-clock epoch time of
+    fleet t = 0 otherwise (so a real flight's stamps line up with the lab's other recordings). ``clock`` (optional) stamps ``/run/info`` and ``/run/end``; ``clock_step_s`` is
     the lockstep clock's step (0 for a wall clock), which the replay needs to reproduce the
     run's timeline exactly.
 
@@ -479,7 +479,7 @@ class BagRecorder:
         seed: int = 0,
         backend: str = "",
         simulated: bool = False,
-        time_origin_ns: int = 0,
+        time_origin_ns: int | None = None,
         clock: Clock | None = None,
         clock_step_s: float = 0.0,
         start_time: float | None = None,
@@ -497,6 +497,10 @@ class BagRecorder:
             )
         if not (isinstance(seed, (int, np.integer)) and 0 <= int(seed) < 2**64):
             raise BagError(f"{self._path}: seed must be an integer in [0, 2^64), got {seed!r}")
+        if time_origin_ns is None:
+            # simulated: ROS sim time, t = 0 at the start; a real flight: wall-clock (epoch) stamps,
+            # as the lab's other recordings have (fleet t = 0 is now minus the clock's reading)
+            time_origin_ns = 0 if simulated else time.time_ns() - (round(clock.now() * 1e9) if clock else 0)
         if int(time_origin_ns) < 0:
             raise BagError(f"{self._path}: time_origin_ns must be >= 0, got {time_origin_ns}")
         if not (flush_interval_s > 0):

@@ -692,7 +692,7 @@ def test_recorder_refuses_bad_input(tmp_path):
     (tmp_path / "exists").mkdir()
     with pytest.raises(BagError, match="cannot create bag"):
         BagRecorder(tmp_path / "exists", ("cf1",), handle_signals=False)
-    rec = BagRecorder(tmp_path / "c", ("cf1", "cf2"), handle_signals=False)
+    rec = BagRecorder(tmp_path / "c", ("cf1", "cf2"), handle_signals=False, time_origin_ns=0)
     with pytest.raises(BagError, match="non-simulated"):
         rec.record_truth(0.0, ("cf1", "cf2"), np.zeros((2, 3)))
     with pytest.raises(BagError, match="unknown vehicles"):
@@ -725,12 +725,30 @@ def test_recorder_refuses_bad_input(tmp_path):
 def test_exception_in_the_with_block_is_recorded(tmp_path):
     path = tmp_path / "exc"
     with pytest.raises(ZeroDivisionError):
-        with BagRecorder(path, ("cf1",), handle_signals=False) as rec:
+        with BagRecorder(path, ("cf1",), handle_signals=False, time_origin_ns=0) as rec:
             rec.record_event(SafetyEvent(1.5, "cf1", "link_lost", "no heartbeat"))
             1 / 0
     bag = read_bag(path)
     assert bag.end.outcome == "exception" and "ZeroDivisionError" in bag.end.detail
+    assert bag.info.time_origin_ns == 0
     assert bag.end.time == 1.5 and bag.safety_events[0].kind == "link_lost"
+
+
+def test_a_real_flights_stamps_are_wall_clock_time(tmp_path):
+    """Not simulated: the stamps are epoch times (fleet t = 0 at the wall time the clock read
+    0), and read_bag gives back fleet-clock seconds."""
+    before = time.time_ns()
+    with BagRecorder(tmp_path / "real", ("cf1",), handle_signals=False) as rec:
+        rec.record_event(SafetyEvent(2.5, "cf1", "link_lost"))
+    after = time.time_ns()
+    bag = read_bag(tmp_path / "real")
+    assert before <= bag.info.time_origin_ns <= after
+    assert bag.safety_events[0].time == 2.5
+    from mcap.reader import make_reader
+
+    with open(tmp_path / "real" / "real.mcap", "rb") as f:
+        stamps = [m.log_time for _, ch, m in make_reader(f).iter_messages() if ch.topic == "/events/safety"]
+    assert stamps == [bag.info.time_origin_ns + 2_500_000_000]
 
 
 def _child_main(argv: list[str]) -> None:
