@@ -337,7 +337,9 @@ def test_replaying_the_shipped_bag_of_c_reproduces_its_decisions(tmp_path):
     original = json.loads((SHIPPED / "c_psg_mpc_short.report.json").read_text())
     out = tmp_path / "replay"
     cmp = _replay_and_compare(SHIPPED / "c_psg_mpc_short", original, out, exact=False)
-    assert cmp["psg"]["all_identical"] and cmp["psg"]["identical"] == 2
+    assert cmp["psg"]["all_identical"] and cmp["psg"]["identical"] == 2, (
+        "PSG or the run loop changed since data/bags/c_psg_mpc_short was recorded: regenerate it "
+        "(python data/bags/regenerate.py, see data/bags/README.md)")
     again = json.loads((out / "report.json").read_text())
     # (not min_separation_m: a simulated run's report takes it from every physics step, which
     # the bag does not hold; the replay measures it at the ground ticks)
