@@ -1,4 +1,4 @@
-"""Replay a ROS 2 bag through the guidance stack: :class:`ReplayFleet` and ``testbed replay``.
+"""Replay a ROS 2 bag through the guidance stack, and re-make a run's report from its bag.
 
 :class:`ReplayFleet` implements :class:`hil.interface.Fleet` and nothing more: it delivers the
 logged motion-capture stream on the logged timeline through a lockstep :class:`ReplayClock`
@@ -645,7 +645,7 @@ def _rerun(bag: Bag, out: Path, with_figures: bool, experiment: str | None = Non
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``testbed replay BAG [--out DIR] [--experiment EXP] [--seed N] [--no-rerun] [--no-figures]
     [--check] [--recover]``."""
-    parser.add_argument("bag", help="a ROS 2 MCAP bag (directory or .mcap file)")
+    parser.add_argument("bag", help="a ROS 2 bag: a rosbag2 directory (MCAP or sqlite3) or an .mcap file")
     parser.add_argument("--out", help="output folder (default: <bag>-replay next to the bag)")
     parser.add_argument("--no-rerun", action="store_true",
                         help="only report what the bag holds; do not fly its experiment again")
