@@ -36,6 +36,9 @@ __all__ = ["RunResult", "RunStopped", "TruthProbe", "run_experiment"]
 
 log = logging.getLogger(__name__)
 
+REPLAN_FROM_REFERENCE_M = 0.1  # m: tracking closer than this re-plans from the reference
+
+
 class RunStopped(Exception):
     """The run was stopped before completion (safety event or operator)."""
 
@@ -264,8 +267,20 @@ class _Run:
         tol = self.exp.vehicles.goal_tolerance_m
         return [Target.point(g, tol) for g in goals]
 
+    def _initial_states(self, t: float) -> np.ndarray:
+        """Where each re-plan starts: the measured state (the paper's x_actual), except for a
+        vehicle tracking its current plan within ``REPLAN_FROM_REFERENCE_M``, which re-plans from
+        the plan's own state at ``t``. Re-planning from a measurement that lags the reference
+        would throw away the lag at every re-plan and the vehicle would creep up on its goal."""
+        measured = self.mocap.state(t)
+        if self.trajectories is None:
+            return measured
+        p, v, _ = sample_many(self.trajectories, t)
+        close = np.linalg.norm(measured[:, :3] - p, axis=1) < REPLAN_FROM_REFERENCE_M
+        return np.where(close[:, None], np.hstack([p, v]), measured)
+
     def _replan(self, t: float, targets: list, final_time: float) -> None:
-        state = self.mocap.state(t)
+        state = self._initial_states(t)
         step = self.mpc.replan(t, state, targets, self.exp.bars_xy, final_time=final_time,
                                active=self.active)
         self.log.replan_count += 1
