@@ -28,21 +28,21 @@ rosbag2_bagfile_information:
       2.5], origin = [-2.5, -2.5], z_band = [0.6, 1.4] }\n\n[outputs]\ntimelapse =
       false\nvideo = false\n"
     fft.experiment_name: c_psg_mpc_short
-    fft.project_version: fft-replica 0.1.0 (75c608fc3337)
+    fft.project_version: fft-replica 0.1.0 (8fc041780aae)
     fft.seed: '3'
     fft.simulated: 'true'
     fft.time_origin_ns: '0'
     fft.vehicles: cf1,cf2,cf3,cf4
   duration:
-    nanoseconds: 25250000000
+    nanoseconds: 25050000000
   files:
   - duration:
-      nanoseconds: 25250000000
-    message_count: 12792
+      nanoseconds: 25050000000
+    message_count: 12764
     path: bag.mcap
     starting_time:
       nanoseconds_since_epoch: 0
-  message_count: 12792
+  message_count: 12764
   relative_file_paths:
   - bag.mcap
   ros_distro: rosbags
@@ -58,7 +58,7 @@ rosbag2_bagfile_information:
       type: fft_msgs/msg/RunInfo
       type_description_hash: 
         RIHS01_6c96ed149bfe98b598eafd4ceb5f2fd25d394e365727297922d7f8d4ac99b65c
-  - message_count: 1010
+  - message_count: 1008
     topic_metadata:
       name: /vicon/cf1/cf1
       offered_qos_profiles: ''
@@ -66,7 +66,7 @@ rosbag2_bagfile_information:
       type: geometry_msgs/msg/TransformStamped
       type_description_hash: 
         RIHS01_0a241f87d04668d94099cbb5ba11691d5ad32c2f29682e4eb5653424bd275206
-  - message_count: 1010
+  - message_count: 1008
     topic_metadata:
       name: /vicon/cf2/cf2
       offered_qos_profiles: ''
@@ -74,7 +74,7 @@ rosbag2_bagfile_information:
       type: geometry_msgs/msg/TransformStamped
       type_description_hash: 
         RIHS01_0a241f87d04668d94099cbb5ba11691d5ad32c2f29682e4eb5653424bd275206
-  - message_count: 1010
+  - message_count: 1008
     topic_metadata:
       name: /vicon/cf3/cf3
       offered_qos_profiles: ''
@@ -82,7 +82,7 @@ rosbag2_bagfile_information:
       type: geometry_msgs/msg/TransformStamped
       type_description_hash: 
         RIHS01_0a241f87d04668d94099cbb5ba11691d5ad32c2f29682e4eb5653424bd275206
-  - message_count: 1010
+  - message_count: 1008
     topic_metadata:
       name: /vicon/cf4/cf4
       offered_qos_profiles: ''
@@ -130,7 +130,7 @@ rosbag2_bagfile_information:
       type: fft_msgs/msg/PlannedTrajectory
       type_description_hash: 
         RIHS01_63e9263079c0a4a6b4c681b0d1ab750047f83277bdf1730ad35ce77373fc07b3
-  - message_count: 113
+  - message_count: 111
     topic_metadata:
       name: /cf1/status
       offered_qos_profiles: ''
@@ -146,7 +146,7 @@ rosbag2_bagfile_information:
       type: fft_msgs/msg/PlannedTrajectory
       type_description_hash: 
         RIHS01_63e9263079c0a4a6b4c681b0d1ab750047f83277bdf1730ad35ce77373fc07b3
-  - message_count: 113
+  - message_count: 111
     topic_metadata:
       name: /cf2/status
       offered_qos_profiles: ''
@@ -162,7 +162,7 @@ rosbag2_bagfile_information:
       type: fft_msgs/msg/PlannedTrajectory
       type_description_hash: 
         RIHS01_63e9263079c0a4a6b4c681b0d1ab750047f83277bdf1730ad35ce77373fc07b3
-  - message_count: 113
+  - message_count: 111
     topic_metadata:
       name: /cf3/status
       offered_qos_profiles: ''
@@ -178,7 +178,7 @@ rosbag2_bagfile_information:
       type: fft_msgs/msg/PlannedTrajectory
       type_description_hash: 
         RIHS01_63e9263079c0a4a6b4c681b0d1ab750047f83277bdf1730ad35ce77373fc07b3
-  - message_count: 113
+  - message_count: 111
     topic_metadata:
       name: /cf4/status
       offered_qos_profiles: ''
@@ -186,7 +186,7 @@ rosbag2_bagfile_information:
       type: fft_msgs/msg/VehicleStatus
       type_description_hash: 
         RIHS01_1caf0284cadad2d2698635fb1d6a94b5f67c5a47381e83053f1a6b49e3788727
-  - message_count: 1010
+  - message_count: 1008
     topic_metadata:
       name: /run/mocap_times
       offered_qos_profiles: ''
@@ -202,7 +202,7 @@ rosbag2_bagfile_information:
       type: fft_msgs/msg/PsgDecision
       type_description_hash: 
         RIHS01_fb398ffb7fd8538d485fd246ec280e08e33a633d1258da028da72e3cb9eb53fd
-  - message_count: 5
+  - message_count: 4
     topic_metadata:
       name: /events/safety
       offered_qos_profiles: ''
@@ -210,7 +210,7 @@ rosbag2_bagfile_information:
       type: fft_msgs/msg/SafetyEvent
       type_description_hash: 
         RIHS01_81956383248d53de939f63c46ebc92ef81485caf9693b2104dc12719d787c7b6
-  - message_count: 9
+  - message_count: 0
     topic_metadata:
       name: /events/infeasible
       offered_qos_profiles: ''
