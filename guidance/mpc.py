@@ -30,7 +30,7 @@ from guidance.scp import (
     ScpSettings,
     _as_states,
     _neighbour_mask,
-    _scp_loop,
+    _scp_repaired,
     obstacle_arrays,
     target_boxes,
 )
@@ -174,7 +174,7 @@ class MpcScp:
                 pos, _, _ = tr.sample(seg_times.reshape(-1))
                 nominal[j] = pos.reshape(prob.S, 2, 3)
         previous = list(self.plans)
-        u, events, sweeps, conv, solves, _, _ = _scp_loop(
+        u, events, sweeps, conv, solves, _, _ = _scp_repaired(
             prob, x0s, lo, hi, bars_xy, bars_r, bar_mask, neighbours, act, n_h, t,
             nominal_init=nominal, previous=previous)
         trajs = tuple(

@@ -795,10 +795,12 @@ def _scp_loop(
     t0: float,
     nominal_init: dict[int, np.ndarray] | None = None,
     previous: Sequence[Trajectory | None] | None = None,
+    order: Sequence[int] | None = None,
 ) -> tuple[np.ndarray, list[InfeasibilityEvent], int, bool, int, np.ndarray, set[int]]:
     """Method 2 on one grid. ``neighbours[j, i]``: agent j avoids agent i; ``bar_mask[j, b]``:
-    agent j avoids bar b; ``avoid_steps``: avoidance on steps ``k < avoid_steps``. Returns inputs
-    (N, T, 3), events, sweeps, converged, solves, per-agent solves, agents with slack."""
+    agent j avoids bar b; ``avoid_steps``: avoidance on steps ``k < avoid_steps``; ``order``: the
+    Gauss-Seidel order (default: index order, which is the priority of ``neighbours``). Returns
+    inputs (N, T, 3), events, sweeps, converged, solves, per-agent solves, agents with slack."""
     s = prob.settings
     n = x0s.shape[0]
     t_count, q_count = prob.T, prob.Q
@@ -1022,7 +1024,7 @@ def _scp_loop(
     dirty = active.copy()
     sweeps = 0
     converged = False
-    order = [int(j) for j in np.nonzero(active)[0]]
+    order = [int(j) for j in (range(n) if order is None else order) if active[j]]
     while sweeps < s.max_sweeps:
         sweeps += 1
         changed_any = False
@@ -1079,6 +1081,50 @@ def _scp_loop(
     return u_all, events, sweeps, converged, solves, agent_solves, slack_agents
 
 
+def _scp_repaired(
+    prob: AgentProblem,
+    x0s: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    bars_xy: np.ndarray,
+    bars_r: np.ndarray,
+    bar_mask: np.ndarray,
+    neighbours: np.ndarray,
+    active: np.ndarray,
+    avoid_steps: int,
+    t0: float,
+    nominal_init: dict[int, np.ndarray] | None = None,
+    previous: Sequence[Trajectory | None] | None = None,
+) -> tuple[np.ndarray, list[InfeasibilityEvent], int, bool, int, np.ndarray, set[int]]:
+    """:func:`_scp_loop`, then a priority repair when some agents needed slack or a fallback.
+
+    With the index as priority, an agent whose plan is relaxed (or is a braking/previous-plan
+    fallback) is invisible to the agents before it, which may then fly into it. So the loop is
+    run once more with those agents first: everyone else now plans around them, linearised about
+    the plans just found. The repaired result is kept when fewer agents need slack.
+    """
+    first = _scp_loop(prob, x0s, lo, hi, bars_xy, bars_r, bar_mask, neighbours, active,
+                      avoid_steps, t0, nominal_init, previous)
+    slack = first[6]
+    if not slack or len(slack) == int(active.sum()):
+        return first
+    n = x0s.shape[0]
+    order = sorted(slack) + [j for j in range(n) if j not in slack]
+    rank = np.empty(n, dtype=int)
+    rank[order] = np.arange(n)
+    pairs = (neighbours | neighbours.T) & active[None, :] & active[:, None]
+    repaired = (pairs & (rank[None, :] < rank[:, None])) | (neighbours & ~active[None, :])
+    nominal = {j: prob.points(x0s[j], first[0][j]) for j in range(n) if active[j]}
+    second = _scp_loop(prob, x0s, lo, hi, bars_xy, bars_r, bar_mask, repaired, active,
+                       avoid_steps, t0, nominal, previous, order=order)
+    log.debug("SCP priority repair: %d agents with slack before, %d after", len(slack),
+              len(second[6]))
+    best = second if len(second[6]) < len(slack) else first
+    u, events, sweeps, conv, _, _, slack_best = best
+    return (u, events, first[2] + second[2], conv, first[4] + second[4], first[5] + second[5],
+            slack_best)
+
+
 _SOLVE_KINDS = frozenset({"collision_slack", "unreachable_target", "room_slack",
                           "fallback_brake", "fallback_previous", "target_outside_room"})
 
@@ -1121,7 +1167,7 @@ def plan(
     prob = AgentProblem(np.full(s.steps, s.dt), s)
     neighbours = _neighbour_mask(act, s.inactive)
     bar_mask = np.broadcast_to(act[:, None], (n, bars_xy.shape[0]))
-    u, events, sweeps, conv, solves, agent_solves, slack = _scp_loop(
+    u, events, sweeps, conv, solves, agent_solves, slack = _scp_repaired(
         prob, x0s, lo, hi, bars_xy, bars_r, bar_mask, neighbours, act, prob.T, t0)
     trajs = tuple(
         Trajectory.from_inputs(t0, prob.pred.dts, x0s[j], u[j]) if act[j]
