@@ -900,12 +900,20 @@ class BagRecorder:
             out.append((cns, self._store.serialize_cdr(msg, _CONTACT)))
         return out
 
-    def watch(self, fleet: Fleet) -> Fleet:
-        """``fleet`` with what it reports recorded: every ``status()`` answer (``/<name>/status``)
-        and the origin of every event (``source`` "fleet" for those its ``events()`` returned,
-        "run" for the others given to :meth:`record_event`). A replay needs both to answer
-        as the fleet did. Everything else passes through unchanged."""
-        return _WatchedFleet(fleet, self)
+    def watch(self, fleet: Fleet, mocap_poll_s: float | None = None) -> Fleet:
+        """``fleet`` with what it reports recorded: every ``status()`` answer (``/<name>/status``),
+        the origin of every event (``source`` "fleet" for those its ``events()`` returned, "run"
+        for the others given to :meth:`record_event`), and every motion-capture sample it makes
+        available: while time passes in its clock's sleeps, ``poses()`` is read every
+        ``mocap_poll_s`` (default: the clock's step ``dt`` if it is a lockstep clock, so no sample
+        the ground station could see is missed; 0 or a clock without ``dt``: only the run loop's
+        own reads). A replay needs all of it to answer as the fleet did. Everything else passes
+        through unchanged; the time the sleeps end at is the same."""
+        if mocap_poll_s is None:
+            mocap_poll_s = float(getattr(fleet.clock, "dt", 0.0) or 0.0)
+        if not (mocap_poll_s >= 0 and math.isfinite(mocap_poll_s)):
+            raise BagError(f"{self._path}: mocap_poll_s must be >= 0 s, got {mocap_poll_s}")
+        return _WatchedFleet(fleet, self, mocap_poll_s)
 
     def _event_source(self, event: SafetyEvent) -> str:
         if id(event) in self._fleet_events:
@@ -1198,14 +1206,52 @@ class BagRecorder:
         raise SignalExit(signum)
 
 
-class _WatchedFleet:
-    """A Fleet whose ``status()`` answers and ``events()`` are noted by a recorder
-    (:meth:`BagRecorder.watch`); the same methods as every Fleet, nothing more."""
+class _PollingClock:
+    """A fleet's clock whose sleeps read the fleet's poses every ``period`` s of the way (for
+    :meth:`BagRecorder.watch`); it ends every sleep where the fleet's clock alone would."""
 
-    def __init__(self, fleet: Fleet, recorder: BagRecorder) -> None:
+    def __init__(self, clock: Clock, period: float, poll: Callable[[], None]) -> None:
+        self._clock = clock
+        self._period = period
+        self._poll = poll
+
+    @property
+    def dt(self) -> float:
+        return float(getattr(self._clock, "dt", 0.0) or 0.0)
+
+    def now(self) -> float:
+        return self._clock.now()
+
+    def sleep(self, dt: float) -> None:
+        if dt < 0 or not math.isfinite(dt):
+            raise ValueError(f"sleep needs a finite dt >= 0 s, got {dt}")
+        self.sleep_until(self._clock.now() + dt)
+
+    def sleep_until(self, t: float) -> None:
+        start = self._clock.now()
+        i = 1
+        while True:  # the targets step from the start, so the loop ends whatever the clock rounds to
+            target = min(t, start + i * self._period)
+            self._clock.sleep_until(target)
+            self._poll()
+            if target >= t:
+                return
+            i += 1
+
+
+class _WatchedFleet:
+    """A Fleet whose ``status()`` answers, ``events()`` and motion capture are noted by a
+    recorder (:meth:`BagRecorder.watch`); the same methods as every Fleet, nothing more."""
+
+    def __init__(self, fleet: Fleet, recorder: BagRecorder, mocap_poll_s: float = 0.0) -> None:
         self._fleet = fleet
         self._rec = recorder
         recorder._watching = True
+        self._clock = _PollingClock(fleet.clock, mocap_poll_s, self._poll) if mocap_poll_s > 0 else fleet.clock
+
+    def _poll(self) -> None:
+        if not self._rec.closed:
+            self._rec.record_mocap(self._fleet.names, self._fleet.poses())
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -1213,10 +1259,13 @@ class _WatchedFleet:
 
     @property
     def clock(self) -> Clock:
-        return self._fleet.clock
+        return self._clock
 
     def poses(self) -> PoseSnapshot:
-        return self._fleet.poses()
+        snap = self._fleet.poses()
+        if not self._rec.closed:
+            self._rec.record_mocap(self._fleet.names, snap)
+        return snap
 
     def status(self) -> tuple[VehicleStatus, ...]:
         st = self._fleet.status()

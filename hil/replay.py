@@ -90,6 +90,11 @@ class ReplayClock:
         self._end = float(end_s)
         self._warned = False
 
+    @property
+    def dt(self) -> float:
+        """The step, s (0: continuous)."""
+        return self._step
+
     def now(self) -> float:
         return self._k * self._step if self._step else self._t
 

@@ -539,10 +539,15 @@ def test_round_trip_of_a_full_experiment_c_run(tmp_path):
     assert len(psg) >= 2 and len(plans) > 20 and sum(map(len, mocap.values())) > 2000
     for n in names:
         got = bag.mocap[n]
-        np.testing.assert_array_equal(got.capture_times, [m[0] for m in mocap[n]])
-        np.testing.assert_array_equal(got.arrival_times, [m[1] for m in mocap[n]])
-        np.testing.assert_array_equal(got.positions, [m[2] for m in mocap[n]])
-        np.testing.assert_array_equal(got.quaternions, [m[3] for m in mocap[n]])
+        # every sample the loop saw, exactly, among all the fleet made available (watch() reads
+        # poses at every clock step: the ideal fleet's 100 Hz, without a gap)
+        k = np.searchsorted(got.capture_times, [m[0] for m in mocap[n]])
+        np.testing.assert_array_equal(got.capture_times[k], [m[0] for m in mocap[n]])
+        np.testing.assert_array_equal(got.arrival_times[k], [m[1] for m in mocap[n]])
+        np.testing.assert_array_equal(got.positions[k], [m[2] for m in mocap[n]])
+        np.testing.assert_array_equal(got.quaternions[k], [m[3] for m in mocap[n]])
+        np.testing.assert_allclose(np.diff(got.capture_times), 1.0 / exp.vicon.rate_hz, atol=1e-9)
+        assert got.capture_times[-1] > bag.setpoints[n].times[-1]
         sp = bag.setpoints[n]
         want = np.array(setpoints[n])
         np.testing.assert_allclose(sp.times, want[:, 0], rtol=0, atol=5e-10)

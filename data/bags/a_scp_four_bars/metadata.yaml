@@ -21,15 +21,15 @@ rosbag2_bagfile_information:
       \ncount = 4\nnames = [\"cf1\", \"cf2\", \"cf3\", \"cf4\"]\nstart = \"given\"\
       \nstart_positions_m = [[1.6, 1.6, 0.0], [-1.6, 1.6, 0.0], [-1.6, -1.6, 0.0],
       [1.6, -1.6, 0.0]]\ngoals_m = [[-1.6, -1.6, 1.0], [1.6, -1.6, 1.0], [1.6, 1.6,
-      1.0], [-1.6, 1.6, 1.0]]\ngoal_tolerance_m = 0.03\nurls = [\"udpin://0.0.0.0:14541\"\
-      , \"udpin://0.0.0.0:14542\", \"udpin://0.0.0.0:14543\", \"udpin://0.0.0.0:14544\"\
+      1.0], [-1.6, 1.6, 1.0]]\ngoal_tolerance_m = 0.03\nurls = [\"udpin://0.0.0.0:14540\"\
+      , \"udpin://0.0.0.0:14541\", \"udpin://0.0.0.0:14542\", \"udpin://0.0.0.0:14543\"\
       ]\n\n[vicon]\nrate_hz = 100.0\nlatency_s = 0.02\njitter_s = 0.002\nposition_noise_m
       = 0.0005\ndropout_probability = 0.01\n\n[radio]\nlatency_s = 0.01\nloss_probability
       = 0.01\n\n[planner]\numax = 2.0\nvmax = 1.0\nrcol = 0.35\nobstacle_radius =
       0.5\ndt = 0.2\nsteps = 50\nsolver = \"daqp\"\nmax_iters = 15\n\n[outputs]\n\
       timelapse = false\nvideo = false\ntimelapse_exposures = 6\n"
     fft.experiment_name: a_scp_four_bars
-    fft.project_version: fft-replica 0.1.0 (fd8f982d817f)
+    fft.project_version: fft-replica 0.1.0 (7c2774c315cc)
     fft.seed: '1'
     fft.simulated: 'true'
     fft.time_origin_ns: '0'
@@ -39,11 +39,11 @@ rosbag2_bagfile_information:
   files:
   - duration:
       nanoseconds: 19100000000
-    message_count: 8803
+    message_count: 14733
     path: bag.mcap
     starting_time:
       nanoseconds_since_epoch: 0
-  message_count: 8803
+  message_count: 14733
   relative_file_paths:
   - bag.mcap
   ros_distro: rosbags
@@ -59,7 +59,7 @@ rosbag2_bagfile_information:
       type: fft_msgs/msg/RunInfo
       type_description_hash: 
         RIHS01_6c96ed149bfe98b598eafd4ceb5f2fd25d394e365727297922d7f8d4ac99b65c
-  - message_count: 709
+  - message_count: 1889
     topic_metadata:
       name: /vicon/cf1/cf1
       offered_qos_profiles: ''
@@ -67,7 +67,7 @@ rosbag2_bagfile_information:
       type: geometry_msgs/msg/TransformStamped
       type_description_hash: 
         RIHS01_0a241f87d04668d94099cbb5ba11691d5ad32c2f29682e4eb5653424bd275206
-  - message_count: 709
+  - message_count: 1892
     topic_metadata:
       name: /vicon/cf2/cf2
       offered_qos_profiles: ''
@@ -75,7 +75,7 @@ rosbag2_bagfile_information:
       type: geometry_msgs/msg/TransformStamped
       type_description_hash: 
         RIHS01_0a241f87d04668d94099cbb5ba11691d5ad32c2f29682e4eb5653424bd275206
-  - message_count: 709
+  - message_count: 1890
     topic_metadata:
       name: /vicon/cf3/cf3
       offered_qos_profiles: ''
@@ -83,7 +83,7 @@ rosbag2_bagfile_information:
       type: geometry_msgs/msg/TransformStamped
       type_description_hash: 
         RIHS01_0a241f87d04668d94099cbb5ba11691d5ad32c2f29682e4eb5653424bd275206
-  - message_count: 709
+  - message_count: 1896
     topic_metadata:
       name: /vicon/cf4/cf4
       offered_qos_profiles: ''
@@ -187,7 +187,7 @@ rosbag2_bagfile_information:
       type: fft_msgs/msg/VehicleStatus
       type_description_hash: 
         RIHS01_1caf0284cadad2d2698635fb1d6a94b5f67c5a47381e83053f1a6b49e3788727
-  - message_count: 709
+  - message_count: 1908
     topic_metadata:
       name: /run/mocap_times
       offered_qos_profiles: ''

@@ -17,8 +17,8 @@ rosbag2_bagfile_information:
       = 1.0\nsetpoint_rate_hz = 50.0\nsettle_s = 1.0\n\n[room]\nlo_m = [-3.0, -3.0,
       0.0]\nhi_m = [3.0, 3.0, 3.0]\n\n[vehicles]\nmodel = \"px4_250\"\ncount = 4\n\
       names = [\"cf1\", \"cf2\", \"cf3\", \"cf4\"]\nstart = \"random\"\nstart_area_m
-      = [-2.2, -2.2, 2.2, 2.2]\nstart_spacing_m = 0.9\nurls = [\"udpin://0.0.0.0:14541\"\
-      , \"udpin://0.0.0.0:14542\", \"udpin://0.0.0.0:14543\", \"udpin://0.0.0.0:14544\"\
+      = [-2.2, -2.2, 2.2, 2.2]\nstart_spacing_m = 0.9\nurls = [\"udpin://0.0.0.0:14540\"\
+      , \"udpin://0.0.0.0:14541\", \"udpin://0.0.0.0:14542\", \"udpin://0.0.0.0:14543\"\
       ]\n\n[vicon]\nrate_hz = 100.0\nlatency_s = 0.01\nposition_noise_m = 0.0005\n\
       \n[radio]\nlatency_s = 0.01\nloss_probability = 0.005\n\n[planner]\numax = 2.0\n\
       vmax = 1.0\nrcol = 0.35\nobstacle_radius = 0.5\ndt = 0.4\nsteps = 20\nsolver
@@ -28,7 +28,7 @@ rosbag2_bagfile_information:
       2.5], origin = [-2.5, -2.5], z_band = [0.6, 1.4] }\n\n[outputs]\ntimelapse =
       false\nvideo = false\n"
     fft.experiment_name: c_psg_mpc_short
-    fft.project_version: fft-replica 0.1.0 (8fc041780aae)
+    fft.project_version: fft-replica 0.1.0 (7c2774c315cc)
     fft.seed: '3'
     fft.simulated: 'true'
     fft.time_origin_ns: '0'
@@ -38,11 +38,11 @@ rosbag2_bagfile_information:
   files:
   - duration:
       nanoseconds: 25050000000
-    message_count: 12764
+    message_count: 20234
     path: bag.mcap
     starting_time:
       nanoseconds_since_epoch: 0
-  message_count: 12764
+  message_count: 20234
   relative_file_paths:
   - bag.mcap
   ros_distro: rosbags
@@ -58,7 +58,7 @@ rosbag2_bagfile_information:
       type: fft_msgs/msg/RunInfo
       type_description_hash: 
         RIHS01_6c96ed149bfe98b598eafd4ceb5f2fd25d394e365727297922d7f8d4ac99b65c
-  - message_count: 1008
+  - message_count: 2500
     topic_metadata:
       name: /vicon/cf1/cf1
       offered_qos_profiles: ''
@@ -66,7 +66,7 @@ rosbag2_bagfile_information:
       type: geometry_msgs/msg/TransformStamped
       type_description_hash: 
         RIHS01_0a241f87d04668d94099cbb5ba11691d5ad32c2f29682e4eb5653424bd275206
-  - message_count: 1008
+  - message_count: 2502
     topic_metadata:
       name: /vicon/cf2/cf2
       offered_qos_profiles: ''
@@ -74,7 +74,7 @@ rosbag2_bagfile_information:
       type: geometry_msgs/msg/TransformStamped
       type_description_hash: 
         RIHS01_0a241f87d04668d94099cbb5ba11691d5ad32c2f29682e4eb5653424bd275206
-  - message_count: 1008
+  - message_count: 2501
     topic_metadata:
       name: /vicon/cf3/cf3
       offered_qos_profiles: ''
@@ -82,7 +82,7 @@ rosbag2_bagfile_information:
       type: geometry_msgs/msg/TransformStamped
       type_description_hash: 
         RIHS01_0a241f87d04668d94099cbb5ba11691d5ad32c2f29682e4eb5653424bd275206
-  - message_count: 1008
+  - message_count: 2503
     topic_metadata:
       name: /vicon/cf4/cf4
       offered_qos_profiles: ''
@@ -186,7 +186,7 @@ rosbag2_bagfile_information:
       type: fft_msgs/msg/VehicleStatus
       type_description_hash: 
         RIHS01_1caf0284cadad2d2698635fb1d6a94b5f67c5a47381e83053f1a6b49e3788727
-  - message_count: 1008
+  - message_count: 2504
     topic_metadata:
       name: /run/mocap_times
       offered_qos_profiles: ''
