@@ -129,6 +129,9 @@ class Onboard:
         self.sp_acceleration = np.zeros((n, 3))
         self.sp_yaw = np.zeros(n)
         self.sp_time = np.full(n, -np.inf)
+        self.sp_stamp = np.full(n, -np.inf)  # sender's time of the newest setpoint applied
+        self.sp_dropped = np.zeros(n, dtype=np.int64)  # setpoints dropped as out of order
+        self._out_of_order_reported = np.full(n, -np.inf)
         self.rotor_commands = np.zeros((n, 4))
         self.time = 0.0
         self._steps = 0
@@ -255,9 +258,34 @@ class Onboard:
         sel = self._sel(which)
         self.mode[sel] = Mode.KILLED
 
-    def set_setpoints(self, vehicles, positions, velocities, accelerations, yaws) -> None:
-        """Setpoints that arrived now (world frame; vehicle indices (M,), arrays (M, 3), (M,))."""
+    def set_setpoints(self, vehicles, positions, velocities, accelerations, yaws,
+                      stamps=None) -> None:
+        """Setpoints that arrived now (world frame; vehicle indices (M,), arrays (M, 3), (M,)).
+
+        ``stamps`` (M,) s, optional: the sender's time of each (MAVLink ``time_boot_ms``). A
+        setpoint older than the newest one applied to its vehicle came late, out of order: it is
+        dropped (counted in ``sp_dropped``) and reported (``setpoints_out_of_order``, at most
+        once a second per vehicle).
+        """
         v = np.asarray(vehicles, dtype=int)
+        if stamps is not None:
+            stamps = np.asarray(stamps, dtype=float)
+            keep = np.ones(len(v), dtype=bool)
+            for k, i in enumerate(v.tolist()):
+                if stamps[k] < self.sp_stamp[i]:
+                    keep[k] = False
+                    self.sp_dropped[i] += 1
+                    if self.time - self._out_of_order_reported[i] >= 1.0:
+                        self._out_of_order_reported[i] = self.time
+                        self._event(i, "setpoints_out_of_order",
+                                    f"setpoint sent {self.sp_stamp[i] - stamps[k]:.3f} s before the "
+                                    "newest applied: dropped")
+                else:
+                    self.sp_stamp[i] = stamps[k]
+            if not keep.all():
+                v = v[keep]
+                positions, velocities = np.asarray(positions)[keep], np.asarray(velocities)[keep]
+                accelerations, yaws = np.asarray(accelerations)[keep], np.asarray(yaws)[keep]
         self.sp_position[v] = positions
         self.sp_velocity[v] = velocities
         self.sp_acceleration[v] = accelerations

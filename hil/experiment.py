@@ -60,30 +60,39 @@ class TruthProbe(Protocol):
 
 
 class _MocapState:
-    """Measured positions and velocities from motion-capture samples (finite differences,
-    low-passed), predicted forward to the present to make up for the latency."""
+    """Measured positions and velocities from motion-capture samples, predicted forward to the
+    present to make up for the latency. Velocities are finite differences over at least
+    ``min_dt`` s (samples closer in time, e.g. two datagrams that arrived together, would turn
+    millimetres of noise into metres per second), low-passed, and bounded by ``max_speed``."""
 
-    def __init__(self, n: int, smoothing: float = 0.5) -> None:
+    def __init__(self, n: int, smoothing: float = 0.5, min_dt: float = 0.008,
+                 max_speed: float = 10.0) -> None:
         self.p = np.full((n, 3), np.nan)
         self.v = np.zeros((n, 3))
         self.t = np.full(n, -np.inf)
-        self._seen = np.full(n, -np.inf)  # capture time of the newest sample, used or not
+        self._p_ref = np.full((n, 3), np.nan)
+        self._t_ref = np.full(n, -np.inf)
         self._a = smoothing
+        self._min_dt = min_dt
+        self._max_speed = max_speed
 
     def update(self, positions: np.ndarray, capture_times: np.ndarray, valid: np.ndarray) -> np.ndarray:
-        """Take a snapshot; return the rows that carry a new sample (a non-finite one is
-        returned, for the log, but not used: the safety monitor reports it)."""
-        fresh = valid & (capture_times > self._seen)
-        self._seen[fresh] = capture_times[fresh]
-        new = fresh & np.all(np.isfinite(positions), axis=1)
-        seen = new & np.isfinite(self.t)
-        if seen.any():
-            dt = (capture_times[seen] - self.t[seen])[:, None]
-            v = (positions[seen] - self.p[seen]) / np.maximum(dt, 1e-4)
-            self.v[seen] = self._a * self.v[seen] + (1.0 - self._a) * v
+        """Take a snapshot; return the rows that carry a new sample."""
+        new = valid & (capture_times > self.t) & np.all(np.isfinite(positions), axis=1)
+        dt = capture_times - self._t_ref
+        diff = new & np.isfinite(self._t_ref) & (dt >= self._min_dt)
+        if diff.any():
+            v = (positions[diff] - self._p_ref[diff]) / dt[diff, None]
+            speed = np.linalg.norm(v, axis=1, keepdims=True)
+            v *= np.minimum(1.0, self._max_speed / np.maximum(speed, 1e-12))
+            self.v[diff] = self._a * self.v[diff] + (1.0 - self._a) * v
+        first = new & ~np.isfinite(self._t_ref)
+        ref = diff | first
+        self._p_ref[ref] = positions[ref]
+        self._t_ref[ref] = capture_times[ref]
         self.p[new] = positions[new]
         self.t[new] = capture_times[new]
-        return np.flatnonzero(fresh)
+        return np.flatnonzero(new)
 
     def state(self, now: float) -> np.ndarray:
         """(N, 6) position and velocity predicted to ``now`` (at most 0.1 s ahead)."""
@@ -236,6 +245,16 @@ class _Run:
             self.clock.sleep_until(t_start + k * self.period)
 
     # ------------------------------------------------------------------ planning
+    def _start_late(self, trajs: list[Trajectory], t_plan: float) -> list[Trajectory]:
+        """On the wall clock (hardware, ``--realtime``) a plan is ready some time after the
+        instant it starts from. Agents that were at rest then wait for it (their plan is shifted
+        to start now) instead of jumping into its middle; moving agents join it where it is."""
+        late = self.clock.now() - t_plan
+        if late <= 0.5 * self.period:
+            return trajs
+        return [Trajectory(tr.times + late, tr.positions, tr.velocities, tr.accelerations)
+                if np.linalg.norm(tr.velocities[0]) < 0.05 else tr for tr in trajs]
+
     def _record_plans(self, t: float, trajs: list[Trajectory]) -> None:
         if self.rec is not None:
             for i, tr in enumerate(trajs):
@@ -285,7 +304,7 @@ class _Run:
                                active=self.active)
         self.log.replan_count += 1
         self._note_events(step.events)
-        self.trajectories = list(step.trajectories)
+        self.trajectories = self._start_late(list(step.trajectories), t)
         self._record_plans(t, self.trajectories)
 
     # ------------------------------------------------------------------ phases
@@ -323,9 +342,9 @@ class _Run:
                           self.plan_settings, t0=t)
         self._note_events(result.events)
         self.log.replan_count += 1
-        self.trajectories = list(result.trajectories)
+        self.trajectories = self._start_late(list(result.trajectories), t)
         self._record_plans(t, self.trajectories)
-        duration = max(tr.times[-1] for tr in self.trajectories) - t
+        duration = max(tr.times[-1] for tr in self.trajectories) - self.clock.now()
         self._fly(duration + self.exp.settle_s, None, math.inf, "scp")
         self.log.iteration_end(self.clock.now())
 
@@ -422,6 +441,11 @@ class _Run:
 
     def finish(self) -> None:
         """Land every vehicle and wait (bounded) for it."""
+        try:  # what the fleet reported since the last read (e.g. the refusal that stopped the run)
+            for ev in self.fleet.events():
+                self._event(ev)
+        except RunStopped:
+            pass
         try:
             self.fleet.land()
         except FleetError as exc:

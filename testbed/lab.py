@@ -251,7 +251,8 @@ class Lab:
             idx = np.array([d.vehicle for d in packets])
             sp = [d.payload for d in packets]
             onboard.set_setpoints(idx, np.array([x[0] for x in sp]), np.array([x[1] for x in sp]),
-                                  np.array([x[2] for x in sp]), np.array([x[3] for x in sp]))
+                                  np.array([x[2] for x in sp]), np.array([x[3] for x in sp]),
+                                  stamps=np.array([d.sent_time for d in packets]))
         if self.mocap_link is not None:
             poses = self.mocap_link.deliver(t)
             if poses:
