@@ -21,6 +21,7 @@ import sys
 from pathlib import Path
 
 from drones.config import ConfigError
+from hil.interface import FleetError
 
 __all__ = ["main"]
 
@@ -145,6 +146,9 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"testbed: error: {exc}", file=sys.stderr)
         return 2
+    except FleetError as exc:  # e.g. a vehicle that cannot be reached
+        print(f"testbed: fleet error: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         return 130
 

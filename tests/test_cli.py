@@ -71,3 +71,52 @@ def test_a_stopped_run_lands_and_writes_everything(tmp_path, sig, status, ended)
     # The bag holds the flight up to the end of the run, landing included.
     assert last >= report["duration_s"] - 0.5
     assert all(len(s.positions) > 100 for s in bag.setpoints.values())
+
+
+def _free_udp_ports(k: int) -> list[int]:
+    import socket
+
+    socks, ports = [], []
+    for _ in range(k):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        socks.append(s)
+        ports.append(s.getsockname()[1])
+    for s in socks:
+        s.close()
+    return ports
+
+
+def test_experiment_a_rehearsed_through_mavsdk_and_loopback_px4_vehicles(tmp_path):
+    """The exact MAVSDK code path a flight uses: `testbed px4-vehicle` (four PX4-like MAVLink
+    vehicles on loopback UDP, with a simulated VICON) and `testbed run --backend mavsdk`."""
+    import re
+
+    text = (Path(__file__).resolve().parent.parent / "data" / "experiments"
+            / "a_scp_four_bars.toml").read_text()
+    *vehicle_ports, vicon_port = _free_udp_ports(5)
+    urls = ", ".join(f'"udpin://0.0.0.0:{p}"' for p in vehicle_ports)
+    text = re.sub(r"^urls = \[.*\]$", f"urls = [{urls}]", text, flags=re.M)
+    text += f"\n[hardware]\nvicon_udp_port = {vicon_port}\n"
+    exp = tmp_path / "a_mavsdk.toml"
+    exp.write_text(text)
+    vehicles = subprocess.Popen(
+        _testbed("px4-vehicle", "--experiment", str(exp), "--ports", *map(str, vehicle_ports),
+                 "--vicon-port", str(vicon_port), "--duration", "120"),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(3.0)
+        proc = subprocess.run(_testbed("run", str(exp), "--backend", "mavsdk", "--out",
+                                       str(tmp_path / "run")),
+                              capture_output=True, text=True, timeout=150)
+    finally:
+        vehicles.terminate()
+        vehicles.wait(timeout=30)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads((tmp_path / "run" / "report.json").read_text())
+    assert report["backend"] == "mavsdk" and report["ended_by"] == "completed"
+    assert report["measured_from"] == "motion_capture"  # no truth on the hardware path
+    assert report["min_separation_m"] >= 0.35
+    assert report["min_bar_clearance_m"] >= 0.5
+    assert max(report["goal_errors_m"]) < 0.10
+    assert report["realtime"] is True
