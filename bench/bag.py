@@ -209,25 +209,27 @@ def run_experiment_cost(name: str, backend: str, tmp: Path) -> tuple[float, floa
 
 
 class _TimedRecorder:
-    """Passes every call to a BagRecorder and adds up the wall time spent in it."""
+    """A BagRecorder whose record_* methods and close() add up the wall time spent in them,
+    whoever calls them (the run loop, or the fleet wrapper of ``watch``)."""
 
     def __init__(self, rec: BagRecorder) -> None:
         self._rec = rec
         self.inside = 0.0
+        for name in [n for n in dir(rec) if n.startswith("record_")] + ["close"]:
+            setattr(rec, name, self._timed(getattr(rec, name)))
 
-    def __getattr__(self, name: str):
-        attr = getattr(self._rec, name)
-        if not callable(attr):
-            return attr
-
+    def _timed(self, method):
         def timed(*args, **kwargs):
             w0 = time.perf_counter()
             try:
-                return attr(*args, **kwargs)
+                return method(*args, **kwargs)
             finally:
                 self.inside += time.perf_counter() - w0
 
         return timed
+
+    def __getattr__(self, name: str):
+        return getattr(self._rec, name)
 
 
 def main() -> None:

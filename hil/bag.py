@@ -520,6 +520,7 @@ class BagRecorder:
         self._last_capture_ns = [-1] * len(self._names)
         self._count = 0
         self._watching = False
+        self._last_caps: dict[tuple[str, ...], list[float]] = {}  # per row labels: the last snapshot's capture times
         self._fleet_events: dict[int, SafetyEvent] = {}  # id -> event, from the watched fleet
 
         defs = load_msg_definitions()
@@ -557,8 +558,8 @@ class BagRecorder:
                 log.warning("rosbags MCAP writer has no close_chunk(); chunks flush at 1 MiB only")
             else:
                 # zstd frame checksums: a corrupted chunk fails to decompress in every reader
-                # (rosbags writes no chunk CRC).
-                opts = {zstd.CompressionParameter.checksum_flag: 1}
+                # (rosbags writes no chunk CRC); level 1: twice as fast as 3, 1 % larger here.
+                opts = {zstd.CompressionParameter.checksum_flag: 1, zstd.CompressionParameter.compression_level: 1}
                 self._storage.compressor = lambda data: zstd.compress(data, options=opts)
             self._conns: dict[str, Any] = {}
             self._open_connections(defs)
@@ -640,7 +641,7 @@ class BagRecorder:
           its capture time is new (an occluded vehicle repeats its last sample; vicon_bridge
           publishes nothing then);
         - ``record_mocap(names, snapshot, rows=None)``: the same with the snapshot's rows labelled
-          by ``names``; ``rows`` (indices) says which rows carry a new sample (default: dedupe);
+          by ``names``; ``rows`` (indices) limits it to those rows (still written once each);
         - ``record_mocap(MocapSamples(...))``: every row written as given.
         """
         if isinstance(data, MocapSamples):
@@ -661,21 +662,23 @@ class BagRecorder:
                 snap, labels = snapshot, tuple(data)
             else:
                 raise TypeError("record_mocap takes a PoseSnapshot, MocapSamples, or (names, snapshot, rows)")
+            caps = np.asarray(snap.capture_times, dtype=float).reshape(-1).tolist()
+            if caps == self._last_caps.get(labels):
+                return 0  # the same samples as the last snapshot (the common case when polled often)
             idx = self._label_index(labels, "mocap")
             m = len(labels)
             valid = np.asarray(snap.valid, dtype=bool).reshape(-1).tolist()
-            if len(valid) != m:
+            if len(valid) != m or len(caps) != m:
                 raise BagError(f"{self._path}: {m} names for a snapshot of {len(valid)} rows")
-            caps = np.asarray(snap.capture_times, dtype=float).reshape(-1).tolist()
             arrs = np.asarray(snap.arrival_times, dtype=float).reshape(-1).tolist()
-            if rows is None:
-                last = self._last_capture_ns
-                origin = self._origin
-                take = [i for i in range(m) if valid[i] and math.isfinite(caps[i])
-                        and origin + round(caps[i] * 1e9) != last[idx[i]]]
-            else:
-                take = [int(i) for i in np.asarray(rows, dtype=np.int64).reshape(-1).tolist()
-                        if valid[int(i)] and math.isfinite(caps[int(i)])]
+            candidates = range(m) if rows is None else [int(i) for i in np.asarray(rows, dtype=np.int64).reshape(-1).tolist()]
+            last = self._last_capture_ns
+            origin = self._origin
+            # a sample is written once: not again when a vehicle is occluded (vicon_bridge
+            # publishes nothing then), nor when the run loop and watch() both pass it
+            take = [i for i in candidates if valid[i] and math.isfinite(caps[i])
+                    and origin + round(caps[i] * 1e9) > last[idx[i]]]
+            self._last_caps[labels] = caps
             if not take:
                 return 0
             pos = _rows(snap.positions, m, 3)
