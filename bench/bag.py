@@ -275,7 +275,13 @@ def main() -> None:
               f"(inside recorder calls; {100 * frac_diff:.1f} % by difference), "
               f"sim speed {SECONDS / med['loop_bag']:.0f}x real time")
         if args.run:
-            plain, with_bag, inside, msgs = run_experiment_cost(args.run, args.backend, tmp)
+            runs = [run_experiment_cost(args.run, args.backend, tmp) for _ in range(args.repeats)]
+            plain = statistics.median(r[0] for r in runs)
+            with_bag = statistics.median(r[1] for r in runs)
+            inside = statistics.median(r[2] for r in runs)
+            msgs = runs[0][3]
+            print(f"real run shares per repeat (inside recorder calls): "
+                  f"{', '.join(f'{100 * r[2] / r[1]:.1f} %' for r in runs)}")
             print(f"real run {args.run} ({args.backend} backend, {msgs} messages): {plain:.2f} s wall without "
                   f"bag, {with_bag:.2f} s with; recording = {100 * inside / with_bag:.2f} % of the run's wall "
                   f"time (inside recorder calls; {100 * (with_bag - plain) / with_bag:.1f} % by difference)")
