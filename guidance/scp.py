@@ -1101,7 +1101,7 @@ def _scp_repaired(
     With the index as priority, an agent whose plan is relaxed (or is a braking/previous-plan
     fallback) is invisible to the agents before it, which may then fly into it. So the loop is
     run once more with those agents first: everyone else now plans around them, linearised about
-    the plans just found. The repaired result is kept when fewer agents need slack.
+    the plans just found. The repaired result is kept unless it needs slack for a new agent.
     """
     first = _scp_loop(prob, x0s, lo, hi, bars_xy, bars_r, bar_mask, neighbours, active,
                       avoid_steps, t0, nominal_init, previous)
@@ -1119,7 +1119,9 @@ def _scp_repaired(
                        avoid_steps, t0, nominal, previous, order=order)
     log.debug("SCP priority repair: %d agents with slack before, %d after", len(slack),
               len(second[6]))
-    best = second if len(second[6]) < len(slack) else first
+    # The repaired plans are kept when no new agent needs slack: the ones that still do now come
+    # first, so every other agent has planned around them.
+    best = second if (len(second[6]) < len(slack) or set(second[6]) <= set(slack)) else first
     u, events, sweeps, conv, _, _, slack_best = best
     return (u, events, first[2] + second[2], conv, first[4] + second[4], first[5] + second[5],
             slack_best)
