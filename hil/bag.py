@@ -53,7 +53,6 @@ import subprocess
 import sys
 import threading
 import time
-import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Sequence
@@ -437,7 +436,7 @@ class Bag:
 
 # --- the recorder -----------------------------------------------------------------------------
 
-_OPEN_RECORDERS: "weakref.WeakSet[BagRecorder]" = weakref.WeakSet()
+_OPEN_RECORDERS: "set[BagRecorder]" = set()  # kept alive until closed, so the exit hook closes them
 _SIGNALS = tuple(s for s in (getattr(signal, n, None) for n in ("SIGINT", "SIGTERM", "SIGHUP")) if s)
 
 

@@ -739,6 +739,21 @@ def test_exception_in_the_with_block_is_recorded(tmp_path):
     assert bag.end.time == 1.5 and bag.safety_events[0].kind == "link_lost"
 
 
+def test_a_recorder_left_open_is_closed_at_exit(tmp_path):
+    """A process that forgets close() (or dies by an unhandled exception) still leaves a
+    closed bag: the interpreter's exit hook closes it."""
+    code = ("import sys; from hil.bag import BagRecorder; from hil.interface import SafetyEvent\n"
+            "rec = BagRecorder(sys.argv[1], ('cf1',), handle_signals=False, time_origin_ns=0)\n"
+            "rec.record_event(SafetyEvent(1.0, 'cf1', 'link_lost'))\n"
+            "del rec\n"
+            "raise RuntimeError('the run loop crashed')\n")
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path / "left")], cwd=str(ROOT),
+                         env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True, text=True, timeout=60)
+    assert out.returncode == 1 and "the run loop crashed" in out.stderr
+    bag = read_bag(tmp_path / "left")
+    assert bag.complete and bag.end.outcome == "exit" and bag.safety_events[0].kind == "link_lost"
+
+
 def test_a_real_flights_stamps_are_wall_clock_time(tmp_path):
     """Not simulated: the stamps are epoch times (fleet t = 0 at the wall time the clock read
     0), and read_bag gives back fleet-clock seconds."""
