@@ -6,7 +6,7 @@ backend (long). The baseline, measured in the same run, is the wall clock itself
 factor is simulated seconds per wall second (above 1: faster than real time). For C the run is
 repeated without pictures and bag, and the ratio says what the outputs cost.
 
-    python bench/experiments.py [--repeats N] [--with-d-sim] [--only a,b,c,d]
+    python bench/experiments.py [--repeats N] [--with-d-sim] [--with-d-damage] [--only a,b,c,d]
 """
 
 from __future__ import annotations
@@ -19,12 +19,26 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
+from guidance.psg import Damage
 from hil.experiment_config import load_experiment
 from hil.runner import execute
 
 
-def timed(name: str, backend: str, **outputs) -> tuple[float, float, dict]:
+def timed(name: str, backend: str, damage_fraction: float = 0.0, **outputs) -> tuple[float, float, dict]:
     exp = load_experiment(name)
+    if damage_fraction:
+        # Issue 8's claim: 20 % of the agents lost at iteration 20, the formation repaired by 35.
+        rng = np.random.default_rng(exp.seed)
+        lost = tuple(int(i) for i in rng.choice(exp.vehicles.count,
+                                                int(damage_fraction * exp.vehicles.count),
+                                                replace=False))
+        psg = dataclasses.replace(exp.psg, damage=(Damage(iteration=20, agents=lost),))
+        text, source = exp.text, exp.source
+        exp = dataclasses.replace(exp, psg=psg)
+        object.__setattr__(exp, "text", text)
+        object.__setattr__(exp, "source", source)
     if outputs:
         text, source = exp.text, exp.source
         exp = dataclasses.replace(exp, outputs=dataclasses.replace(exp.outputs, **outputs))
@@ -41,6 +55,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--with-d-sim", action="store_true")
+    ap.add_argument("--with-d-damage", action="store_true",
+                    help="D on the ideal backend with 20 %% of the agents lost at iteration 20")
     ap.add_argument("--only", default="a,b,c,d")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
@@ -54,17 +70,24 @@ def main() -> None:
     if args.with_d_sim:
         cases["d-sim"] = ("d_swarm_200_i", "sim")
         chosen.append("d-sim")
+    if args.with_d_damage:
+        cases["d-damage"] = ("d_swarm_200_i", "ideal")
+        chosen.append("d-damage")
     print(f"{'experiment':24s} {'backend':7s} {'wall s':>8s} {'sim s':>8s} {'RTF':>6s}  result")
     for key in chosen:
         name, backend = cases[key]
         walls, sims = [], []
         for _ in range(args.repeats):
-            wall, sim, rep = timed(name, backend)
+            wall, sim, rep = timed(name, backend, 0.2 if key == "d-damage" else 0.0)
             walls.append(wall)
             sims.append(sim)
         w, s = statistics.median(walls), statistics.median(sims)
-        extra = (f"hellinger {rep['hellinger'][-1]:.3f}" if rep["hellinger"]
-                 else f"min sep {rep['min_separation_m']} m")
+        extra = (f"hellinger {rep['hellinger'][0]:.3f} -> {rep['hellinger'][-1]:.3f}, "
+                 f"transitions {rep['transitions'][0]} -> {rep['transitions'][-1]}, "
+                 f"near misses < Rcol after iteration 1: {sum(n[0] for n in rep['near_misses'][1:])}"
+                 if rep["hellinger"] else f"min sep {rep['min_separation_m']} m")
+        if key == "d-damage":
+            extra += f", hellinger at 20/21: {rep['hellinger'][19]:.3f}/{rep['hellinger'][20]:.3f}"
         print(f"{name:24s} {backend:7s} {w:8.1f} {s:8.1f} {s / w:6.2f}  {rep['ended_by']}, {extra}")
         if key == "c":
             bare = statistics.median(timed(name, backend, timelapse=False, video=False, bag=False,
