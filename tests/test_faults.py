@@ -106,6 +106,20 @@ def test_vicon_blackout_of_one_vehicle_and_of_all(fly):
     assert max(r["goal_errors_m"]) < 0.10  # the crossing still ends at the goals
 
 
+def test_long_vicon_blackout_of_one_vehicle_lands_it_and_the_rest_carry_on(fly):
+    """C: no poses of cf2 for 3 s. The ground's monitor holds it at 0.5 s stale and lands it at
+    2 s; the other three carry on and spread over three quadrants (the best 3 agents can do)."""
+    r, bag, exp = fly("c_psg_mpc_quadrants", vicon_blackouts=[
+        {"vehicle": "cf2", "start_s": 8.0, "end_s": 11.0}])
+    _assert_safe(r, bag, exp)
+    assert [v for t, v in _events(r, "stale_hold") if 8.45 < t < 8.6] == ["cf2"]
+    assert [v for t, v in _events(r, "stale_land") if 9.95 < t < 10.1] == ["cf2"]
+    landed = _events(r, "landed")
+    assert landed[0][1] == "cf2" and landed[0][0] < 15.0  # long before the others
+    assert sorted(r["bin_counts"][-1]) == [0, 1, 1, 1]
+    assert r["hellinger"][-1] == pytest.approx(np.sqrt(1.0 - 3.0 * np.sqrt(0.25 / 3.0)), abs=1e-6)
+
+
 def test_vicon_latency_spike(fly):
     """Frames captured during 1 s arrive 0.3 s late: the autopilots' poses are then too old,
     they hold on dead reckoning and report it; after the spike they fly on to their goals."""
