@@ -29,6 +29,23 @@ sensors and vehicles; other backends ignore it (a real lab's faults are not sche
   as found) with a probability per solve. The planner must check the answer, not trust it
   (``guidance.scp`` certifies every solution and falls back safely).
 
+In an experiment file (times in s of simulated time; A takes off until about 3.9 s)::
+
+    [faults]
+    vicon_blackouts = [{ vehicle = "cf2", start_s = 6.0, end_s = 6.4 },
+                       { vehicle = "*", start_s = 8.0, end_s = 8.3 }]
+    vicon_latency = [{ start_s = 9.0, end_s = 10.0, extra_latency_s = 0.3 }]
+    vicon_dropouts = [{ start_s = 10.5, end_s = 12.0, probability = 0.9 }]
+    pose_jumps = [{ vehicle = "cf1", time_s = 7.0, swap_with = "cf3" },
+                  { vehicle = "cf2", time_s = 12.5, offset_m = [0.5, 0.0, 0.0] }]
+    pose_nans = [{ vehicle = "cf4", time_s = 11.0 }]
+    radio_loss = [{ start_s = 6.0, end_s = 6.6 },
+                  { vehicle = "cf2", start_s = 9.0, end_s = 9.5, probability = 0.5 }]
+    radio_reorder = [{ start_s = 6.0, end_s = 10.0, extra_delay_s = 0.15 }]
+    motor_failures = [{ vehicle = "cf2", time_s = 8.0, rotor = 0 }]
+    arm_refusals = [{ vehicle = "cf3", reason = "compass not calibrated" }]
+    solver = [{ start_s = 5.0, end_s = 7.0, mode = "fail" }]
+
 Randomness: one ``numpy.random.Generator`` per run-time part, spawned by the lab from its own,
 and drawn only inside fault windows, so a run without faults is bit for bit the run it was.
 """
@@ -354,7 +371,8 @@ class RadioFaults:
         self._rng = rng
         self._loss = [(_mask(names, b.vehicle), b.start_s, b.end_s, b.probability)
                       for b in config.radio_loss]
-        self._reorder = [(r.start_s, r.end_s, r.extra_delay_s) for r in config.radio_reorder] if reorder else []
+        self._reorder = ([(r.start_s, r.end_s, r.extra_delay_s) for r in config.radio_reorder]
+                         if reorder else [])
 
     @property
     def active(self) -> bool:

@@ -412,7 +412,8 @@ def test_future_faults_leave_a_run_bit_for_bit_unchanged():
             lab.takeoff(0.5)
             lab.advance_to(1.5)
             s = lab.vicon_samples()
-            samples.append((s.positions.copy(), s.capture_times.copy(), lab.truth.state().positions.copy()))
+            samples.append((s.positions.copy(), s.capture_times.copy(),
+                            lab.truth.state().positions.copy()))
         finally:
             lab.close()
     for x, y in zip(*samples):
@@ -420,6 +421,19 @@ def test_future_faults_leave_a_run_bit_for_bit_unchanged():
 
 
 # --- the experiment file -----------------------------------------------------------------------
+
+def test_the_documented_example_section_loads():
+    import tomllib
+
+    import testbed.faults
+
+    doc = testbed.faults.__doc__
+    block = doc[doc.index("    [faults]\n"):doc.index("Randomness")]
+    table = tomllib.loads("\n".join(line[4:] for line in block.splitlines()))["faults"]
+    faults = from_table(FaultsConfig, table, "testbed/faults.py docstring")
+    assert all(getattr(faults, name) for name in table) and len(table) == 10
+    faults.check_vehicles(("cf1", "cf2", "cf3", "cf4"))
+
 
 def test_faults_section_of_an_experiment_file(tmp_path):
     base = Path(load_experiment("a_scp_four_bars").source).read_text()
@@ -437,9 +451,11 @@ def test_faults_section_of_an_experiment_file(tmp_path):
     assert load_experiment("a_scp_four_bars").faults == FaultsConfig() and not FaultsConfig()
     for bad, key in (
         ('pose_nans = [{ vehicle = "cf9", time_s = 1.0 }]', "faults.pose_nans[0].vehicle"),
-        ('motor_failures = [{ vehicle = "cf1", time_s = 1.0, rotor = 4 }]', "faults.motor_failures[0].rotor"),
+        ('motor_failures = [{ vehicle = "cf1", time_s = 1.0, rotor = 4 }]',
+         "faults.motor_failures[0].rotor"),
         ('radio_loss = [{ start_s = 2.0, end_s = 1.0 }]', "faults.radio_loss[0]"),
-        ('pose_jumps = [{ vehicle = "*", time_s = 1.0, offset_m = [0.1, 0, 0] }]', "faults.pose_jumps[0]"),
+        ('pose_jumps = [{ vehicle = "*", time_s = 1.0, offset_m = [0.1, 0, 0] }]',
+         "faults.pose_jumps[0]"),
         ('solver = [{ start_s = 0.0, end_s = 1.0, mode = "lie" }]', "faults.solver[0].mode"),
         ('vicon_latency = [{ start_s = 0.0, end_s = 1.0, extra_latency_s = 9.0 }]',
          "faults.vicon_latency[0].extra_latency_s"),
