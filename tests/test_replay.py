@@ -383,3 +383,25 @@ def test_the_guidance_flies_on_a_labs_recorded_flight(tmp_path):
     # an experiment whose vehicles the bag does not have is refused clearly
     _foreign_bag(tmp_path / "lab")
     assert run_command(_args(tmp_path / "lab", tmp_path / "o4", "--experiment", "a_scp_four_bars")) == 2
+
+
+def test_a_bag_cut_short_is_refused_then_recovered(tmp_path, capsys):
+    """A bag whose recorder died (cut at 60 %): ``testbed replay`` says it is truncated;
+    with ``--recover`` it reports what the complete chunks hold."""
+    fleet = IdealFleet(NAMES, START, IdealConfig(dt=0.01, mocap_rate_hz=100.0))
+    with BagRecorder(tmp_path / "full", NAMES, seed=SEED, clock=fleet.clock, clock_step_s=0.01,
+                     handle_signals=False, flush_interval_s=1e-4) as rec:
+        guidance(rec.watch(fleet), 4.0, recorder=rec)
+    data = (tmp_path / "full" / "full.mcap").read_bytes()
+    (tmp_path / "cut").mkdir()
+    (tmp_path / "cut" / "cut.mcap").write_bytes(data[: int(0.6 * len(data))])
+    assert run_command(_args(tmp_path / "cut", tmp_path / "o1", "--no-rerun")) == 2
+    assert "truncated" in capsys.readouterr().out
+    assert run_command(_args(tmp_path / "cut", tmp_path / "o2", "--no-rerun", "--recover", "--no-figures")) == 0
+    report = json.loads((tmp_path / "o2" / "report.json").read_text())
+    assert report["ended_by"] == "unknown (bag not closed)" and report["seed"] == SEED
+    from hil.replay import bag_report
+
+    full = bag_report(read_bag(tmp_path / "full"))
+    assert 1.0 < report["duration_s"] < full["duration_s"] - 0.2  # the first part, not all of it
+    assert report["mocap"]["cf1"]["rate_hz"] == pytest.approx(100.0, rel=1e-6)
