@@ -1368,16 +1368,10 @@ def _read_clean(file: Path) -> tuple[dict[int, _Conn], dict[str, str]]:
             entry = conns[conn.id]
             entry.stamps.append(ts)
             entry.raws.append(raw)
-        custom = _custom_data_of(reader)
+        custom: dict[str, str] = {}  # custom_data comes from metadata.yaml (rosbags' reader skips the MCAP copy)
     finally:
         reader.close()
     return conns, custom
-
-
-def _custom_data_of(reader: McapReader) -> dict[str, str]:
-    meta = getattr(reader, "metadata", None)
-    data = getattr(meta, "custom_data", None) if meta is not None else None
-    return dict(data) if isinstance(data, dict) else {}
 
 
 def _custom_data_yaml(meta: Path | None) -> dict[str, str]:
