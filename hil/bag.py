@@ -569,6 +569,7 @@ class BagRecorder:
                 and self._writer.compression_mode != CompressionMode.MESSAGE
             self._label_cache: dict[tuple[str, ...], list[int]] = {}
             self._times_templates: dict[int, _StampedDoubles] = {}
+            self._times_structs: dict[int, struct.Struct] = {}
             self._fast_tf = _StampedDoubles(self._store, _T, lambda ns, v: self._tf_msg(ns, "x", v), 7)
             self._fast_sp = _StampedDoubles(self._store, _SETPOINT, self._setpoint_msg, 10)
             self._fast_truth = {
@@ -683,29 +684,39 @@ class BagRecorder:
             pos = _rows(snap.positions, m, 3)
             quat = _rows(snap.quaternions, m, 4)
         pack, pack7 = _STAMP.pack, _D7.pack
+        origin = self._origin
+        tf_out = self._tf_out
         items = []
         written = []
         exact: list[float] = []
         now = self._clock.now() if self._clock is not None else None
+        latest = -1
         for i in take:
-            conn, head, middle = self._tf_out[labels[i]]
-            cns, ans = self._ns(caps[i], "capture time"), self._ns(arrs[i], "arrival time")
-            seen = arrs[i] if now is None else now  # the loop may see a sample before its arrival stamp
+            conn, head, middle = tf_out[labels[i]]
+            c, a = caps[i], arrs[i]
+            if not (math.isfinite(c) and math.isfinite(a)):
+                raise BagError(f"{self._path}: capture and arrival times must be finite, got {c}, {a}")
+            cns, ans = origin + round(c * 1e9), origin + round(a * 1e9)
+            if cns < 0 or ans < 0:
+                raise BagError(f"{self._path}: mocap times {c}, {a} s are before the bag's time origin")
+            if ans > latest:
+                latest = ans
             sec, nsec = divmod(cns, _NS)
-            p, q = pos[i], quat[i]
-            items.append((conn, ans, head + pack(sec, nsec) + middle + pack7(p[0], p[1], p[2], q[0], q[1], q[2], q[3])))
+            items.append((conn, ans, head + pack(sec, nsec) + middle + pack7(*pos[i], *quat[i])))
             written.append((idx[i], cns))
-            exact += (float(idx[i]), caps[i], arrs[i], seen)
-        latest = max(it[1] for it in items)
-        items.append((self._conns[TOPIC_MOCAP_TIMES], latest,
-                      self._times_template(len(take)).pack(latest, struct.pack(f"<{len(exact)}d", *exact))))
+            exact += (float(idx[i]), c, a, a if now is None else now)  # the loop may see it before its arrival stamp
+        k = len(written)
+        fmt = self._times_structs.get(k)
+        if fmt is None:
+            fmt = self._times_structs[k] = struct.Struct(f"<{4 * k}d")
+        items.append((self._conns[TOPIC_MOCAP_TIMES], latest, self._times_template(k).pack(latest, fmt.pack(*exact))))
         with self._writing():
             self._emit(items)
             last = self._last_capture_ns
             for j, cns in written:
                 if cns > last[j]:
                     last[j] = cns
-        return len(written)
+        return k
 
     def record_setpoints(self, time_s: float, names: Sequence[str], batch: SetpointBatch) -> None:
         """Record the setpoints sent at ``time_s`` (fleet clock, s); ``names`` label the batch's
