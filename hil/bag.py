@@ -19,8 +19,9 @@ them without this project. Topics (see ``data/msgs/README.md``):
   stamps are them rounded to the ns) and when the run loop saw each, so a replay hands the
   guidance the very same numbers at the very same moments and reproduces the run bit for bit.
 
-:meth:`BagRecorder.watch` wraps the fleet so that its ``status()`` answers and the origin of its
-events are recorded too (a replay answers with them).
+:meth:`BagRecorder.watch` wraps the fleet so that its ``status()`` answers, the origin of its
+events and every motion-capture sample it makes available (its poses are read at every step of
+a lockstep clock) are recorded too; a replay answers with them.
 
 The run's metadata is stored twice, on purpose: in ``/run/info``, which is written and flushed
 to disk when the recorder opens, so a bag whose process was killed still says what it holds

@@ -2,8 +2,10 @@
 
 :class:`ReplayFleet` implements :class:`hil.interface.Fleet` and nothing more: it delivers the
 logged motion-capture stream on the logged timeline through a lockstep :class:`ReplayClock`
-(a sample is seen once the clock reaches its logged arrival time, as it was in the run), plays
-back the logged safety events, and keeps whatever the guidance sends it in a
+(a sample is seen once the clock reaches the moment the run first saw it, logged in
+``/run/mocap_times``; in a foreign bag, its arrival time), answers ``status()`` with the logged
+answers (else with what a PX4-like vehicle would say, judged from its poses), plays back the
+events the fleet reported, and keeps whatever the guidance sends it in a
 :class:`SetpointLog` given by the caller, to be compared with the logged setpoints by
 :func:`compare_setpoints` (the comparison is not a Fleet method: the Fleet surface is the same
 on every backend).
