@@ -133,6 +133,7 @@ class _Run:
         self.mpc = MpcScp(self.plan_settings, exp.mpc, len(self.names))
         self.monitor = SafetyMonitor(exp.monitor, self.names, emergency)
         self.monitoring = False
+        self.landing = False  # in finish(): the monitor reports, it no longer stops the run
 
     # ------------------------------------------------------------------ ticking
     def _read(self) -> None:
@@ -156,7 +157,7 @@ class _Run:
             if names:
                 command(tuple(names))
                 self.active[[self.names.index(nm) for nm in names]] = False
-        if verdict.stop:
+        if verdict.stop and not self.landing:
             raise RunStopped("safety monitor: " + (verdict.events[-1].kind if verdict.events
                                                    else "no vehicle left to fly"))
 
@@ -441,6 +442,7 @@ class _Run:
 
     def finish(self) -> None:
         """Land every vehicle and wait (bounded) for it."""
+        self.landing = True
         try:  # what the fleet reported since the last read (e.g. the refusal that stopped the run)
             for ev in self.fleet.events():
                 self._event(ev)

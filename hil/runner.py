@@ -97,49 +97,51 @@ def execute(exp: Experiment, backend: str, out: Path, realtime: bool = False, gu
     recorder = None
     result: RunResult | None = None
     extra: dict[str, Any] = {"realtime": bool(realtime or backend == "mavsdk")}
-    try:
-        if exp.outputs.bag:
-            bag_path = out / "bag"
-            if bag_path.exists():
-                import shutil
+    emergency = EmergencyStop(on_trigger=lambda reason: be.fleet.emergency_stop())
+    # Signals are ours until every output is written: a Ctrl-C while the report is being written
+    # must not cost the report.
+    with _Interrupts(emergency):
+        try:
+            if exp.outputs.bag:
+                bag_path = out / "bag"
+                if bag_path.exists():
+                    import shutil
 
-                shutil.rmtree(bag_path)
-            recorder = BagRecorder(
-                bag_path, fleet.names, experiment_name=exp.name, experiment_text=exp.text,
-                seed=exp.seed, backend=backend, simulated=be.truth is not None,
-                clock=fleet.clock, clock_step_s=getattr(be.fleet.clock, "dt", 0.0),
-                handle_signals=False,
-            )
-        hook = be.pictures.frame if be.pictures is not None else None
-        emergency = EmergencyStop(on_trigger=lambda reason: be.fleet.emergency_stop())
-        with _Interrupts(emergency):
+                    shutil.rmtree(bag_path)
+                recorder = BagRecorder(
+                    bag_path, fleet.names, experiment_name=exp.name, experiment_text=exp.text,
+                    seed=exp.seed, backend=backend, simulated=be.truth is not None,
+                    clock=fleet.clock, clock_step_s=getattr(be.fleet.clock, "dt", 0.0),
+                    handle_signals=False,
+                )
+            hook = be.pictures.frame if be.pictures is not None else None
             flown = recorder.watch(fleet) if recorder is not None else fleet  # statuses into the bag
             result = run_experiment(exp, flown, truth=be.truth, recorder=recorder,
                                     frame_hook=hook, progress=progress,
                                     stop=lambda: emergency.stop_requested, emergency=emergency)
-        if be.pictures is not None:
-            try:
-                extra.update(be.pictures.finish(out))
-            except Exception:
-                log.exception("time-lapse or video failed")
-        physics_separation = getattr(be.truth, "min_separation", None)
-        if physics_separation is not None and np.isfinite(physics_separation()):
-            extra["min_separation_physics_m"] = round(float(physics_separation()), 6)
-        if isinstance(fleet, PacedFleet):
-            extra["realtime_lag_s"] = round(fleet.clock.lag_s, 4)
-        report = write_report(exp, result, backend, out, truth=be.truth is not None, extra=extra,
-                              with_figures=exp.outputs.figures)
-        if recorder is not None:
-            report["bag"] = "bag"
-        return report
-    finally:
-        if recorder is not None:
-            outcome = result.ended_by if result is not None else "exception"
-            recorder.close(outcome="completed" if outcome == "completed" else outcome)
-        try:
-            fleet.close()
+            if be.pictures is not None:
+                try:
+                    extra.update(be.pictures.finish(out))
+                except Exception:
+                    log.exception("time-lapse or video failed")
+            physics_separation = getattr(be.truth, "min_separation", None)
+            if physics_separation is not None and np.isfinite(physics_separation()):
+                extra["min_separation_physics_m"] = round(float(physics_separation()), 6)
+            if isinstance(fleet, PacedFleet):
+                extra["realtime_lag_s"] = round(fleet.clock.lag_s, 4)
+            report = write_report(exp, result, backend, out, truth=be.truth is not None,
+                                  extra=extra, with_figures=exp.outputs.figures)
+            if recorder is not None:
+                report["bag"] = "bag"
+            return report
         finally:
-            be.close()
+            if recorder is not None:
+                outcome = result.ended_by if result is not None else "exception"
+                recorder.close(outcome="completed" if outcome == "completed" else outcome)
+            try:
+                fleet.close()
+            finally:
+                be.close()
 
 
 def default_out_dir(exp: Experiment, backend: str) -> Path:
