@@ -139,3 +139,28 @@ def test_testbed_run_without_arguments(tmp_path):
     assert summary["experiment"] == "c_psg_mpc_quadrants" and summary["backend"] == "sim"
     assert summary["contacts"] == 0
     assert (tmp_path / "runs" / "c_psg_mpc_quadrants-sim-seed3" / "report.json").exists()
+
+
+def test_a_stopped_mid_crossing_spreads_out_before_landing():
+    """At 8.1 s of A two vehicles pass 0.4 m above one another: a stop then must not land them
+    straight down onto each other. The ground station first flies everyone to one layer."""
+    from hil.experiment import run_experiment
+    from hil.runner import make_backend
+
+    exp = _replace(load_experiment("a_scp_four_bars"),
+                   {"outputs.timelapse": False, "outputs.video": False})
+    be = make_backend(exp, "sim")
+    try:
+        result = run_experiment(exp, be.fleet, truth=be.truth,
+                                stop=lambda: be.fleet.clock.now() > 8.1)
+        landed = not any(s.in_air for s in be.fleet.status())
+        truth_positions = be.truth.positions()
+    finally:
+        be.fleet.close()
+    assert result.ended_by == "interrupted"
+    assert [e["kind"] for e in result.log.safety_events].count("spread_before_landing") == 1
+    assert result.contacts == []
+    assert landed and np.all(truth_positions[:, 2] < 0.2)
+    xy = truth_positions[:, :2]
+    gaps = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + 9 * np.eye(len(xy))
+    assert gaps.min() >= 0.35

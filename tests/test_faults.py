@@ -195,9 +195,10 @@ def test_radio_loss_burst(fly):
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "known defect of the run loop's stop: the others hold where they are, mid-crossing, and "
-    "finish() lands every vehicle straight down at once; at the stop cf4 passes 0.39 m above "
-    "cf1 (0.22 m apart in x-y) and lands on it at 13.56 s"))
+    "known defect: on a lost link the backend holds the others where they are, mid-crossing, "
+    "and a hold latches, so the ground cannot spread them out before landing (it does after a "
+    "stop that leaves them flying: test_a_stopped_mid_crossing_spreads_out_before_landing); "
+    "cf4 passes 0.39 m above cf1 (0.22 m apart in x-y) and lands on it at 13.56 s"))
 def test_radio_link_lost_stops_the_run_safely(fly):
     """cf2's link down for 1.5 s: after the 1 s timeout the ground reports it lost, the others
     hold, the run stops and every vehicle lands (cf2 on its own failsafe)."""
