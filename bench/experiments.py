@@ -15,15 +15,19 @@ import argparse
 import dataclasses
 import logging
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
+# The repository first: bench/hil.py and bench/testbed.py would shadow the packages.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from guidance.psg import Damage
-from hil.experiment_config import load_experiment
-from hil.runner import execute
+import numpy as np  # noqa: E402
+
+from guidance.psg import Damage  # noqa: E402
+from hil.experiment_config import load_experiment  # noqa: E402
+from hil.runner import execute  # noqa: E402
 
 
 def timed(name: str, backend: str, damage_fraction: float = 0.0, **outputs) -> tuple[float, float, dict]:
