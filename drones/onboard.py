@@ -414,7 +414,6 @@ class Onboard:
 
     def _control(self, dt: float) -> np.ndarray:
         mode = self.mode
-        est = self.estimator
         flying = _FLYING[mode]
         if flying.all():
             return thrusts_to_speeds(self.model, self._thrusts(mode, flying, dt))

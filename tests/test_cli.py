@@ -54,7 +54,6 @@ def test_a_stopped_run_lands_and_writes_everything(tmp_path, sig, status, ended)
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         _wait_for_bag_flight(out, 120)
-        t_kill = time.monotonic()
         proc.send_signal(sig)
         stdout, stderr = proc.communicate(timeout=120)
     finally:
