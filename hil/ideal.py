@@ -27,7 +27,7 @@ from hil.interface import (
     SetpointBatch,
     VehicleStatus,
 )
-from hil.safety import EventLog, Geofence, GeofenceConfig, takeoff_refusal
+from hil.safety import EventLog, Geofence, GeofenceConfig, names_mask, takeoff_refusal
 
 __all__ = [
     "IdealConfig",
@@ -367,12 +367,7 @@ class IdealFleet:
             raise FleetError("fleet is closed")
 
     def _mask(self, names: tuple[str, ...] | None) -> np.ndarray:
-        if names is None:
-            return np.ones(len(self._names), dtype=bool)
-        unknown = set(names) - set(self._names)
-        if unknown:
-            raise FleetError(f"unknown vehicles {sorted(unknown)}; fleet has {self._names}")
-        return np.isin(np.array(self._names), list(names))
+        return names_mask(self._names, names)
 
     def _step(self) -> None:
         dt = self._cfg.dt

@@ -12,9 +12,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drones.config import spec
-from hil.interface import PoseSnapshot, SafetyEvent, SetpointBatch
+from hil.interface import FleetError, PoseSnapshot, SafetyEvent, SetpointBatch
 
-__all__ = ["EventLog", "Geofence", "GeofenceConfig", "stale_mask", "takeoff_refusal"]
+__all__ = ["EventLog", "Geofence", "GeofenceConfig", "names_mask", "stale_mask", "takeoff_refusal"]
 
 
 @dataclass(frozen=True)
@@ -106,6 +106,17 @@ class Geofence:
             )
         self._clipping = clipped
         return SetpointBatch(pc, vc, ac, np.asarray(sp.yaws, dtype=float), sp.mask)
+
+
+def names_mask(fleet_names: tuple[str, ...], names: tuple[str, ...] | None) -> np.ndarray:
+    """(N,) bool: the vehicles ``names`` of a fleet (``None``: all); unknown names are a
+    :class:`hil.interface.FleetError`."""
+    if names is None:
+        return np.ones(len(fleet_names), dtype=bool)
+    unknown = set(names) - set(fleet_names)
+    if unknown:
+        raise FleetError(f"unknown vehicles {sorted(unknown)}; fleet has {fleet_names}")
+    return np.isin(np.array(fleet_names), list(names))
 
 
 def stale_mask(snapshot: PoseSnapshot, now: float, max_age_s: float) -> np.ndarray:

@@ -29,7 +29,7 @@ from hil.interface import (
     SetpointBatch,
     VehicleStatus,
 )
-from hil.safety import EventLog, Geofence, GeofenceConfig, takeoff_refusal
+from hil.safety import EventLog, Geofence, GeofenceConfig, names_mask, takeoff_refusal
 from testbed.lab import Lab, LabConfig
 from testbed.truth import Truth
 from testbed.world import VehicleStart
@@ -190,12 +190,7 @@ class SimFleet:
             raise FleetError("fleet is closed")
 
     def _mask(self, names: tuple[str, ...] | None) -> np.ndarray:
-        if names is None:
-            return np.ones(len(self._names), dtype=bool)
-        unknown = set(names) - set(self._names)
-        if unknown:
-            raise FleetError(f"unknown vehicles {sorted(unknown)}; fleet has {self._names}")
-        return np.isin(np.array(self._names), list(names))
+        return names_mask(self._names, names)
 
     def _sel(self, mask: np.ndarray) -> list[str]:
         return [self._names[i] for i in np.flatnonzero(mask)]
