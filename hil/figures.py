@@ -30,7 +30,8 @@ _DPI = 110
 def _save(fig: plt.Figure, path: Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
+    if fig.get_layout_engine() is None:
+        fig.tight_layout()
     fig.savefig(path, dpi=_DPI)
     plt.close(fig)
     return path
@@ -62,7 +63,8 @@ def plot_bin_counts(counts: np.ndarray, iterations: Sequence[int], rows: int, co
     counts = np.asarray(counts, dtype=float)
     chosen = [i for i in iterations if 0 <= i < len(counts)] or [len(counts) - 1]
     vmax = max(1.0, float(counts[chosen].max()))
-    fig, axes = plt.subplots(1, len(chosen), figsize=(3.0 * len(chosen), 3.2), squeeze=False)
+    fig, axes = plt.subplots(1, len(chosen), figsize=(3.0 * len(chosen), 3.2), squeeze=False,
+                             layout="constrained")
     for ax, i in zip(axes[0], chosen):
         img = counts[i].reshape(rows, cols)
         im = ax.imshow(img, origin="lower", cmap="viridis", vmin=0.0, vmax=vmax)
