@@ -116,15 +116,29 @@ def test_same_seed_same_run_on_the_lockstep_lab(runs):
     assert r2["hellinger"] == r1["hellinger"]
 
 
-def test_d_swarm_on_the_ideal_backend_reduced(runs):
-    """D at the paper's density (200 agents, 5 x 5 bins of 2.5 m, the I, Rcol 250 mm); the full
-    35 iterations are in bench/experiments.py, CI flies the first iterations."""
-    r, _ = runs("d_swarm_200_i", "ideal", **{"psg.iterations": 3})
+@pytest.mark.slow
+def test_d_swarm_200_on_the_ideal_backend_with_20_percent_lost_at_iteration_20(tmp_path):
+    """The paper's simulation at its scale (200 agents, 5 x 5 bins of 2.5 m, the I, 35 PSG
+    iterations, MPC-SCP with 20 steps of 0.5 s, Rcol 250 mm), with issue 8's damage on top: 20 %
+    of the agents, drawn at random, lost at iteration 20. The swarm repairs itself."""
+    from guidance.psg import Damage
+
+    exp = load_experiment("d_swarm_200_i")
+    lost = tuple(int(i) for i in np.random.default_rng(20).choice(200, 40, replace=False))
+    exp = _replace(exp, {"psg.damage": (Damage(iteration=20, agents=lost),),
+                         "outputs.bag": False})
+    r = execute(exp, "ideal", tmp_path)
     assert r["ended_by"] == "completed", r["reason"]
-    assert len(r["vehicles"]) == 200
-    assert r["hellinger"][-1] < r["hellinger"][0] or r["hellinger"][0] < 0.3
+    assert len(r["hellinger"]) == 35
+    assert r["hellinger"][0] > 0.3
+    assert r["hellinger"][-1] < 0.2
+    assert np.mean(r["transitions"][-5:]) < 0.25 * r["transitions"][0]
     # No pair closer than Rcol after the first iteration (the paper's Fig. 3, blue curve).
-    assert all(nm[0] == 0 for nm in r["near_misses"][1:]), r["near_misses"]
+    assert [nm[0] for nm in r["near_misses"][1:]] == [0] * 34, r["near_misses"]
+    lost_events = [e for e in r["safety_events"] if e["kind"] == "damage"]
+    assert len(lost_events) == 1 and lost_events[0]["detail"].startswith("remove 40")
+    for name in ("convergence.png", "bin_counts.png", "near_misses.png"):
+        assert (tmp_path / name).read_bytes().startswith(PNG_MAGIC)
 
 
 def test_testbed_run_without_arguments(tmp_path):
