@@ -24,7 +24,7 @@ from guidance.bins import BinGrid
 from guidance.markov import hellinger_distance
 from guidance.mpc import MpcScp
 from guidance.psg import psg_step
-from guidance.scp import Target, plan as scp_plan
+from guidance.scp import InfeasibilityEvent, Target, plan as scp_plan
 from guidance.trajectory import Trajectory, sample_many
 from hil.experiment_config import Experiment, formation_vector
 from hil.bag import BagRecorder, InfeasibleEvent
@@ -133,6 +133,8 @@ class _Run:
         self.mpc = MpcScp(self.plan_settings, exp.mpc, len(self.names))
         self.monitor = SafetyMonitor(exp.monitor, self.names, emergency)
         self.monitoring = False
+        self.checked_until = np.full(n, np.inf)  # s: plans collision-checked up to here
+        self.braking = np.zeros(n, dtype=bool)
         self.landing = False  # in finish(): the monitor reports, it no longer stops the run
 
     # ------------------------------------------------------------------ ticking
@@ -198,7 +200,23 @@ class _Run:
             a = np.zeros_like(p)
         return SetpointBatch(p, v, a, self.yaws, mask=self.active.copy())
 
+    def _brake_unchecked(self, t: float) -> None:
+        """An agent whose plan is about to leave the part that was checked for collisions (its
+        re-plans keep failing) brakes to a stop while it is still on the checked part."""
+        if self.trajectories is None:
+            return
+        lead = self.plan_settings.vmax / self.plan_settings.umax
+        due = np.flatnonzero(~self.braking & self.active & (t >= self.checked_until - lead))
+        for i in due:
+            tr = self.trajectories[i]
+            self.trajectories[i] = Trajectory.brake(t, tr.state(t), self.plan_settings.umax)
+            self.braking[i] = True
+            self._note_events([InfeasibilityEvent(int(i), t, "brake_unchecked", 0.0,
+                                                  "no fresh plan: braking before the checked "
+                                                  "horizon ends")])
+
     def _tick(self, t: float) -> None:
+        self._brake_unchecked(t)
         batch = self._sample(t)
         self.fleet.send_setpoints(batch)
         self._read()
@@ -306,6 +324,16 @@ class _Run:
         self.log.replan_count += 1
         self._note_events(step.events)
         self.trajectories = self._start_late(list(step.trajectories), t)
+        # Avoidance holds on the horizon only; a plan kept from an earlier re-plan (no solution
+        # now) is checked up to that earlier horizon.
+        horizon_end = t + self.exp.mpc.horizon_steps * self.exp.mpc.dt1
+        fresh = np.ones(len(self.names), dtype=bool)
+        for ev in step.events:
+            if ev.kind in ("fallback_previous", "fallback_brake"):
+                fresh[int(ev.agent)] = False
+        covered = horizon_end >= final_time - 1e-9
+        self.checked_until[fresh] = np.inf if covered else horizon_end
+        self.braking[fresh] = False
         self._record_plans(t, self.trajectories)
 
     # ------------------------------------------------------------------ phases

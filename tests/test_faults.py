@@ -296,12 +296,13 @@ def test_qp_solver_failures_and_garbage_are_checked_not_trusted(fly):
     assert r["bin_counts"][-1] == [1, 1, 1, 1] and r["hellinger"][-1] == pytest.approx(0.0)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "known defect: when every re-plan fails for longer than the MPC horizon (3 s), the previous "
-    "plans run out and the vehicles stop at their horizon ends; cf1 and cf3 touch at 8.08 s"))
 def test_qp_solver_failing_longer_than_the_horizon(fly):
+    """Every re-plan fails for 3 s, the MPC horizon: the kept plans would leave the part that was
+    checked for collisions, so each vehicle brakes while still on it (reported), then re-plans."""
     r, bag, exp = fly("c_psg_mpc_quadrants", solver=[{"start_s": 5.0, "end_s": 8.0, "mode": "fail"}])
     _assert_safe(r, bag, exp, min_separation=HARD_LIMIT)
+    brakes = [e for e in r["infeasible_events"] if e["kind"] == "brake_unchecked"]
+    assert brakes and all(5.0 < e["time"] < 8.0 for e in brakes)
 
 
 def test_qp_solver_garbage_for_the_one_plan_of_scp(fly):
