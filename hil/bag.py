@@ -1299,6 +1299,9 @@ class _WatchedFleet:
     def hold(self, names: tuple[str, ...] | None = None) -> None:
         self._fleet.hold(names)
 
+    def resume(self, names: tuple[str, ...] | None = None) -> None:
+        self._fleet.resume(names)
+
     def land(self, names: tuple[str, ...] | None = None) -> None:
         self._fleet.land(names)
 

@@ -482,6 +482,7 @@ class _Run:
         if d.min() >= self.plan_settings.rcol:
             return
         t = self.clock.now()
+        self.fleet.resume(tuple(self.names[i] for i in idx))  # e.g. held after a lost link
         z = float(np.clip(self.exp.altitude_m, self.exp.room.lo_m[2] + 0.3, self.exp.room.hi_m[2] - 0.3))
         reach = 2.0 * self.plan_settings.rcol
         targets = [Target.box((p[i, 0] - reach, p[i, 1] - reach, z), (p[i, 0] + reach, p[i, 1] + reach, z))

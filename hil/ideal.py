@@ -343,6 +343,11 @@ class IdealFleet:
         self._model.hold(mask)
         self._latched |= mask
 
+    def resume(self, names: tuple[str, ...] | None = None) -> None:
+        self._check_open()
+        m = self._model
+        self._latched &= ~(self._mask(names) & m.in_air & (m.mode == Mode.HOLD))
+
     def land(self, names: tuple[str, ...] | None = None) -> None:
         self._check_open()
         mask = self._mask(names)

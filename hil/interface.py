@@ -172,6 +172,11 @@ class Fleet(Protocol):
         """Hold position (all vehicles, or those named)."""
         ...
 
+    def resume(self, names: tuple[str, ...] | None = None) -> None:
+        """Follow streamed setpoints again after a commanded :meth:`hold` (all vehicles, or
+        those named; a vehicle that is landing, lost or on the ground is not resumed)."""
+        ...
+
     def land(self, names: tuple[str, ...] | None = None) -> None:
         """Land (all vehicles, or those named)."""
         ...

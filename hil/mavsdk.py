@@ -519,6 +519,13 @@ class MavsdkFleet:
         results = self._all(chosen, self._hold_call)
         self._raise_failures("hold", results)
 
+    def resume(self, names: tuple[str, ...] | None = None) -> None:
+        self._check_open()
+        with self._lock:
+            for v in self._select(names):
+                if v.in_air and not v.lost and v.mode == FlightMode.HOLD:
+                    v.latched = False  # the next setpoint restarts offboard
+
     def land(self, names: tuple[str, ...] | None = None) -> None:
         self._check_open()
         chosen = self._select(names)

@@ -84,6 +84,9 @@ class PacedFleet:
     def hold(self, names: tuple[str, ...] | None = None) -> None:
         self._fleet.hold(names)
 
+    def resume(self, names: tuple[str, ...] | None = None) -> None:
+        self._fleet.resume(names)
+
     def land(self, names: tuple[str, ...] | None = None) -> None:
         self._fleet.land(names)
 

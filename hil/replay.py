@@ -409,6 +409,14 @@ class ReplayFleet:
         for i in sel:
             self._mode[i] = "hold"
 
+    def resume(self, names: tuple[str, ...] | None = None) -> None:
+        self._check_open()
+        sel = self._select(names)
+        self._command("resume", tuple(self._names[i] for i in sel))
+        for i in sel:
+            if self._mode[i] == "hold":
+                self._mode[i] = "offboard"
+
     def land(self, names: tuple[str, ...] | None = None) -> None:
         self._check_open()
         sel = self._select(names)

@@ -158,6 +158,13 @@ class SimFleet:
         self._pending_mask &= ~mask
         self._lab.hold(self._sel(mask))  # a vehicle on the ground has nothing to hold
 
+    def resume(self, names: tuple[str, ...] | None = None) -> None:
+        self._check_open()
+        in_air = np.array([s.in_air and s.mode != "land" for s in self._lab.status()])
+        mask = self._mask(names) & in_air & ~self._lost
+        self._latched &= ~mask
+        self._lab.offboard(self._sel(mask))
+
     def land(self, names: tuple[str, ...] | None = None) -> None:
         self._check_open()
         mask = self._mask(names)

@@ -194,11 +194,6 @@ def test_radio_loss_burst(fly):
     assert max(r["goal_errors_m"]) < 0.10
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "known defect: on a lost link the backend holds the others where they are, mid-crossing, "
-    "and a hold latches, so the ground cannot spread them out before landing (it does after a "
-    "stop that leaves them flying: test_a_stopped_mid_crossing_spreads_out_before_landing); "
-    "cf4 passes 0.39 m above cf1 (0.22 m apart in x-y) and lands on it at 13.56 s"))
 def test_radio_link_lost_stops_the_run_safely(fly):
     """cf2's link down for 1.5 s: after the 1 s timeout the ground reports it lost, the others
     hold, the run stops and every vehicle lands (cf2 on its own failsafe)."""
@@ -208,6 +203,8 @@ def test_radio_link_lost_stops_the_run_safely(fly):
     assert "cf2 lost" in r["reason"]
     assert [v for t, v in _events(r, "link_lost") if 10.0 <= t < 10.1] == ["cf2"]
     assert sorted(v for t, v in _events(r, "landed")) == ["cf1", "cf2", "cf3", "cf4"]
+    # Held mid-crossing, one above another: resumed and flown apart to one layer, then landed.
+    assert len(_events(r, "spread_before_landing")) == 1
 
 
 def test_radio_setpoints_delayed_and_out_of_order(fly):

@@ -157,3 +157,26 @@ def test_bad_input_raises():
         fleet.send_setpoints(SetpointBatch.hold(np.zeros((2, 3))))
     with pytest.raises(FleetError, match="unknown"):
         fleet.land(("zz",))
+
+
+def test_hold_latches_until_resumed():
+    fleet = IdealFleet(("a", "b"), _grid(2))
+    _fly(fleet)
+    here = fleet.poses().positions.copy()
+    fleet.hold()
+    away = here + np.array([0.5, 0.0, 0.0])
+    for _ in range(100):
+        fleet.send_setpoints(SetpointBatch.hold(away))
+        fleet.clock.sleep(0.02)
+    np.testing.assert_allclose(fleet.poses().positions, here, atol=0.01)  # held: ignored
+    fleet.resume(("a",))
+    for _ in range(150):
+        fleet.send_setpoints(SetpointBatch.hold(away))
+        fleet.clock.sleep(0.02)
+    p = fleet.poses().positions
+    np.testing.assert_allclose(p[0], away[0], atol=0.01)  # resumed: followed
+    np.testing.assert_allclose(p[1], here[1], atol=0.01)  # still held
+    fleet.land(("b",))
+    fleet.resume(("b",))  # a landing vehicle is not resumed
+    fleet.clock.sleep(3.0)
+    assert not fleet.status()[1].in_air

@@ -46,6 +46,7 @@ FLEET = _protocol_members(Fleet)
 
 def test_fleet_protocol_is_what_the_issue_lists():
     assert FLEET == {"names", "clock", "poses", "status", "arm", "takeoff", "send_setpoints", "hold",
+                     "resume",
                      "land", "emergency_stop", "events", "close"}
 
 

@@ -169,6 +169,16 @@ def test_setpoints_arrive_at_the_configured_rate_then_hold_and_land():
         time.sleep(0.5)
         assert [len(l.setpoints) for l in group.links] == n_before  # offboard stopped, no re-sends
         np.testing.assert_allclose(fleet.poses().positions, target, atol=0.03)
+        # resume: offboard again, setpoints followed (the first vehicle only)
+        fleet.resume((fleet.names[0],))
+        back = hover.copy()
+        t_end = time.monotonic() + 3.0
+        while time.monotonic() < t_end and np.abs(fleet.poses().positions[0] - back[0]).max() > 0.03:
+            fleet.send_setpoints(SetpointBatch.hold(back))
+            time.sleep(0.02)
+        np.testing.assert_allclose(fleet.poses().positions[0], back[0], atol=0.03)
+        np.testing.assert_allclose(fleet.poses().positions[1], target[1], atol=0.03)  # still held
+        assert [s.mode for s in fleet.status()] == ["offboard", "hold"]
         fleet.land()
         wait_until(fleet, lambda: not any(s.in_air or s.armed for s in fleet.status()), 6.0, "landing")
         np.testing.assert_allclose(fleet.poses().positions[:, 2], START[:2, 2], atol=0.01)
