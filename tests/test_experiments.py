@@ -178,3 +178,34 @@ def test_a_stopped_mid_crossing_spreads_out_before_landing():
     xy = truth_positions[:, :2]
     gaps = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + 9 * np.eye(len(xy))
     assert gaps.min() >= 0.35
+
+
+@pytest.mark.slow
+def test_soak_c_for_ten_simulated_minutes_keeps_memory_flat(tmp_path):
+    """C flown for 10 simulated minutes in one run, bag on (bench/soak.py flies the full 30):
+    the process's memory stays flat and nothing happens beyond the configured VICON occlusions
+    and the landings."""
+    import collections
+    import os
+
+    def rss_mb() -> float:
+        with open("/proc/self/statm") as fh:
+            return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+
+    exp = load_experiment("c_psg_mpc_quadrants")
+    exp = _replace(exp, {"psg.iterations": 67, "psg.stop_below": -1.0, "time_limit_s": 1200.0,
+                         "outputs.timelapse": False, "outputs.video": False})
+    samples: list[tuple[float, float]] = []
+
+    def progress(t: float, label: str) -> None:
+        if not samples or t - samples[-1][0] >= 60.0:
+            samples.append((t, rss_mb()))
+
+    r = execute(exp, "sim", tmp_path, progress=progress)
+    assert r["ended_by"] == "completed" and r["duration_s"] > 600.0
+    assert r["contacts"] == [] and r["min_separation_m"] >= 0.35
+    after_warm_up = samples[2][1]
+    assert samples[-1][1] < 1.10 * after_warm_up, samples
+    kinds = collections.Counter(e["kind"] for e in r["safety_events"])
+    assert set(kinds) <= {"mocap_lost", "mocap_recovered", "landed"}, kinds
+    assert kinds["landed"] == 4 and r["infeasible_events"] == []
