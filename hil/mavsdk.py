@@ -368,6 +368,7 @@ class MavsdkFleet:
         self._stop = threading.Event()
         self._closed = False
         self._mavsdks: list[Mavsdk] = []
+        self._strangers: set[int] = set()  # system ids heard that are not the fleet's
         self._vehicles: list[_Vehicle] = []
         self._mocap_stale = np.zeros(len(names), dtype=bool)
         try:
@@ -704,6 +705,15 @@ class MavsdkFleet:
                 self._log.add(SafetyEvent(now, v.name, "hold", f"holding: link to {[x.name for x in newly_lost]} lost"))
             if others:
                 threading.Thread(target=self._all, args=(others, self._hold_call), daemon=True).start()
+        # Systems MAVSDK heard that are none of ours (another vehicle on the network, a stray
+        # GCS): ignored, and each reported once.
+        ours = {v.system_id for v in self._vehicles}
+        for m in self._mavsdks:
+            for sid in {s.get_system_id() for s in m.get_systems()} - ours - self._strangers:
+                self._strangers.add(sid)
+                self._log.add(SafetyEvent(now, "*", "unknown_system",
+                                          f"MAVLink system id {sid} is not in the fleet: ignored",
+                                          {"system_id": sid, "count": len(self._strangers)}))
         snap = self.poses()
         stale = ~(snap.age(now) <= self._cfg.mocap_max_age_s)
         for veh in self._vehicles:

@@ -304,3 +304,39 @@ def test_geofence_clips_setpoints_before_they_leave():
     finally:
         fleet.close()
         group.stop()
+
+
+def test_garbage_and_unknown_systems_at_the_ground_are_ignored_and_reported():
+    """Garbage datagrams and a HEARTBEAT from a system that is not in the fleet, sent to the
+    ground's MAVSDK port mid-flight: the fleet keeps flying its vehicle, reports the stranger once."""
+    import socket
+
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    group, ports = _group(1)
+    fleet = _fleet(group, ports)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        hover = take_off(fleet)
+        stranger = mavlink2.MAVLink(None, srcSystem=77, srcComponent=1)
+        beat = stranger.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4,
+                                         0, 0, mavlink2.MAV_STATE_STANDBY).pack(stranger)
+        target = hover + np.array([0.4, 0.0, 0.0])
+        t_end = time.monotonic() + 3.0
+        while time.monotonic() < t_end:
+            sock.sendto(b"\xfd\x30" + bytes(range(40)), ("127.0.0.1", ports[0]))
+            sock.sendto(b"not mavlink at all", ("127.0.0.1", ports[0]))
+            sock.sendto(beat, ("127.0.0.1", ports[0]))
+            fleet.send_setpoints(SetpointBatch.hold(target))
+            time.sleep(0.05)
+        np.testing.assert_allclose(fleet.poses().positions, target, atol=0.03)
+        assert fleet.status()[0].link == LinkState.CONNECTED
+        events = fleet.events()
+        strangers = [e for e in events if e.kind == "unknown_system"]
+        assert len(strangers) == 1 and strangers[0].data["system_id"] == 77
+        assert not [e for e in events if e.kind == "link_lost"]
+        fleet.land()
+    finally:
+        sock.close()
+        fleet.close()
+        group.stop()
