@@ -21,6 +21,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from guidance.bins import BinGrid
+from guidance.consensus import consensus_estimate
 from guidance.markov import hellinger_distance
 from guidance.mpc import MpcScp
 from guidance.psg import psg_step
@@ -404,7 +405,17 @@ class _Run:
                 self._damage(damage[it], current)
             idx = np.flatnonzero(self.active)
             cur_active = current[idx]
-            targets_active, _ = psg_step(cur_active, pi, distances, self.rng)
+            estimate = None  # exact: every agent knows the swarm distribution
+            if psg.estimate.estimate == "consensus":  # each agent's own, from its neighbours
+                cons = consensus_estimate(cur_active, grid.n_bins, self.mocap.p[idx],
+                                          psg.estimate.comm_radius, psg.estimate.rounds)
+                estimate = cons.estimates
+                self.log.consensus_errors.append(cons.max_error)
+                if not cons.within(psg.estimate.eps_consensus):
+                    log.info("PSG iteration %d: consensus error %.3f above eps %.3f", it,
+                             cons.max_error, psg.estimate.eps_consensus)
+            targets_active, _ = psg_step(cur_active, pi, distances, self.rng, estimate=estimate,
+                                         homogeneous=psg.estimate.homogeneous)
             targets = np.full(len(self.names), -1)
             targets[idx] = targets_active
             f = np.bincount(cur_active[cur_active >= 0], minlength=grid.n_bins) / max(1, len(idx))

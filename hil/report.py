@@ -52,6 +52,7 @@ def summarise(exp: Experiment, result: RunResult, backend: str, truth: bool) -> 
         "bin_counts": [c.astype(int).tolist() for c in lg.bin_counts],
         "near_miss_factors": list(NEAR_MISS_FACTORS),
         "near_misses": lg.near_misses,
+        "consensus_errors": [round(e, 6) for e in lg.consensus_errors],
         "infeasible_events": lg.infeasible_events,
         "safety_events": lg.safety_events,
         "replans": lg.replan_count,

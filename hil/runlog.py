@@ -48,6 +48,7 @@ class RunLog:
     transitions: list[int] = field(default_factory=list)
     bin_counts: list[np.ndarray] = field(default_factory=list)
     near_misses: list[list[int]] = field(default_factory=list)
+    consensus_errors: list[float] = field(default_factory=list)  # 1-norm, distributed estimate
     iteration_ends: list[float] = field(default_factory=list)
     # planning and events
     infeasible_events: list[dict] = field(default_factory=list)

@@ -209,3 +209,22 @@ def test_soak_c_for_ten_simulated_minutes_keeps_memory_flat(tmp_path):
     kinds = collections.Counter(e["kind"] for e in r["safety_events"])
     assert set(kinds) <= {"mocap_lost", "mocap_recovered", "landed"}, kinds
     assert kinds["landed"] == 4 and r["infeasible_events"] == []
+
+
+def test_c_with_the_distributed_estimate_on_the_ideal_backend(tmp_path):
+    """PSG with each agent's own estimate of the swarm distribution (consensus with the agents
+    within the communication radius) instead of the exact one: the estimate errors are reported
+    per iteration and the formation is still reached."""
+    from guidance.psg import PsgSettings
+
+    exp = _replace(load_experiment("c_psg_mpc_quadrants"),
+                   {"psg.estimate": PsgSettings(estimate="consensus", comm_radius=6.0, rounds=30),
+                    "outputs.bag": False})
+    r = execute(exp, "ideal", tmp_path)
+    assert r["ended_by"] == "completed", r["reason"]
+    assert len(r["consensus_errors"]) == len(r["hellinger"]) >= 1
+    assert max(r["consensus_errors"]) < 0.05  # 4 agents all in range: agreement within 5 %
+    assert r["bin_counts"][-1] == [1, 1, 1, 1]
+    exact = execute(_replace(load_experiment("c_psg_mpc_quadrants"), {"outputs.bag": False}),
+                    "ideal", tmp_path / "exact")
+    assert exact["consensus_errors"] == []
