@@ -401,8 +401,8 @@ class _Run:
                 pi = formation_vector(changes[it], grid)
             t = self.clock.now()
             current = grid.bin_of(self.mocap.p)
-            if it in damage:
-                self._damage(damage[it], current)
+            scattered = (self._damage(damage[it], current) if it in damage
+                         else np.zeros(len(self.names), dtype=bool))
             idx = np.flatnonzero(self.active)
             cur_active = current[idx]
             estimate = None  # exact: every agent knows the swarm distribution
@@ -418,6 +418,7 @@ class _Run:
                                          homogeneous=psg.estimate.homogeneous)
             targets = np.full(len(self.names), -1)
             targets[idx] = targets_active
+            targets[scattered] = self.rng.integers(0, grid.n_bins, int(scattered.sum()))
             f = np.bincount(cur_active[cur_active >= 0], minlength=grid.n_bins) / max(1, len(idx))
             xi = float(hellinger_distance(pi, f))
             if self.rec is not None:
@@ -467,17 +468,23 @@ class _Run:
             out.append(Target.box(lo, hi))
         return out
 
-    def _damage(self, d, current: np.ndarray) -> None:
+    def _damage(self, d, current: np.ndarray) -> np.ndarray:
+        """Apply a scheduled disturbance; returns the agents it pushes to random bins (N,) bool.
+
+        ``remove``: the agents hit land and leave the swarm. ``scatter``: this iteration they fly
+        to bins drawn uniformly at random instead of their PSG draw (a gust, a prank)."""
         hit = np.isin(current, d.bins) | np.isin(np.arange(len(self.names)), d.agents)
         hit &= self.active
         names = tuple(self.names[i] for i in np.flatnonzero(hit))
         if not names:
-            return
+            return np.zeros(len(self.names), dtype=bool)
         t = self.clock.now()
         self._event(SafetyEvent(t, ",".join(names), "damage", f"{d.mode} {len(names)} agents"))
         if d.mode == "remove":
             self.active[hit] = False
             self.fleet.land(names)
+            return np.zeros(len(self.names), dtype=bool)
+        return hit
 
     def _spread_out(self, max_s: float = 8.0) -> None:
         """Vehicles land straight down, so none may be above another: if two flying vehicles

@@ -228,3 +228,21 @@ def test_c_with_the_distributed_estimate_on_the_ideal_backend(tmp_path):
     exact = execute(_replace(load_experiment("c_psg_mpc_quadrants"), {"outputs.bag": False}),
                     "ideal", tmp_path / "exact")
     assert exact["consensus_errors"] == []
+
+
+def test_c_scatter_damage_disturbs_a_reached_formation(tmp_path):
+    """Damage by scattering in the run loop: C reaches its formation at iteration 4, after which
+    PSG stops moving anyone (M = I at xi = 0); at iteration 5 two vehicles are sent to random bins
+    instead, so the formation is disturbed and the chain starts moving again (the repair itself is
+    shown at the paper's scale by D's damage test and in tests/test_psg.py)."""
+    from guidance.psg import Damage
+
+    base = {"psg.iterations": 6, "psg.stop_below": -1.0, "outputs.bag": False}
+    calm = execute(_replace(load_experiment("c_psg_mpc_quadrants"), base), "ideal", tmp_path / "a")
+    assert calm["hellinger"][3] == 0.0 and calm["transitions"][4:] == [0, 0]
+    hit = _replace(load_experiment("c_psg_mpc_quadrants"),
+                   {**base, "psg.damage": (Damage(iteration=5, agents=(0, 1), mode="scatter"),)})
+    r = execute(hit, "ideal", tmp_path / "b")
+    assert [e["kind"] for e in r["safety_events"]].count("damage") == 1
+    assert r["hellinger"][:4] == calm["hellinger"][:4]
+    assert r["transitions"][4] >= 1 and r["hellinger"][4] > 0.0
