@@ -132,6 +132,7 @@ class _Run:
         self.plan_settings = replace(exp.planner, rcol=exp.planner.rcol + m,
                                      obstacle_radius=exp.planner.obstacle_radius + m)
         self.mpc = MpcScp(self.plan_settings, exp.mpc, len(self.names))
+        self.emergency = emergency
         self.monitor = SafetyMonitor(exp.monitor, self.names, emergency)
         self.monitoring = False
         self.checked_until = np.full(n, np.inf)  # s: plans collision-checked up to here
@@ -244,6 +245,8 @@ class _Run:
             t = self.clock.now()
             if t >= t_end - 1e-9:
                 break
+            if self.emergency is not None and self.emergency.requested:
+                raise RunStopped("emergency stop")
             if self.stop():
                 raise KeyboardInterrupt
             if t - self.t0 > self.exp.time_limit_s:
@@ -528,12 +531,17 @@ class _Run:
                 self._event(ev)
         except RunStopped:
             pass
+        stopped = self.emergency is not None and self.emergency.requested
         try:
-            self._spread_out()
+            if not stopped:
+                self._spread_out()
+        except RunStopped as exc:
+            log.error("spreading out before landing stopped: %s", exc)
         except Exception:  # landing must happen whatever the planner does
             log.exception("spreading out before landing failed; landing where they are")
         try:
-            self.fleet.land()
+            if not (self.emergency is not None and self.emergency.requested):  # motors are off
+                self.fleet.land()
         except FleetError as exc:
             log.error("landing command failed: %s", exc)
         deadline = self.clock.now() + 20.0
@@ -607,5 +615,7 @@ def run_experiment(exp: Experiment, fleet: Fleet, truth: TruthProbe | None = Non
             run.finish()
         except Exception:  # landing must not mask the first error
             log.exception("landing failed")
+    if emergency is not None and emergency.requested:  # also when it came during the landing
+        ended_by, reason = "emergency_stop", emergency.reason
     contacts = list(truth.contacts()) if truth is not None else []
     return RunResult(run.log, ended_by, reason, run.clock.now() - run.t0, contacts)

@@ -119,3 +119,27 @@ def test_experiment_a_rehearsed_through_mavsdk_and_loopback_px4_vehicles(tmp_pat
     assert report["min_bar_clearance_m"] >= 0.5
     assert max(report["goal_errors_m"]) < 0.10
     assert report["realtime"] is True
+
+
+def test_ctrl_c_twice_is_the_emergency_stop(tmp_path):
+    """The first Ctrl-C starts a clean stop; a second one stops every vehicle's motors at once:
+    the run ends by emergency stop, the event is in the report and the bag."""
+    out = tmp_path / "run"
+    proc = subprocess.Popen(_testbed("run", "a_scp_four_bars", "--backend", "ideal", "--realtime",
+                                     "--out", str(out)),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for_bag_flight(out, 120)
+        proc.send_signal(signal.SIGINT)
+        time.sleep(0.5)  # two signals sent at once would arrive as one
+        proc.send_signal(signal.SIGINT)
+        _, stderr = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    report = json.loads((out / "report.json").read_text())
+    assert report["ended_by"] == "emergency_stop", (report["reason"], stderr[-2000:])
+    assert proc.returncode == 1
+    kinds = [e["kind"] for e in report["safety_events"]]
+    assert "emergency_stop" in kinds
+    bag = read_bag(out / "bag")
+    assert any(e.kind == "emergency_stop" for e in bag.safety_events)
