@@ -65,7 +65,8 @@ from rosbags.rosbag2.storage_mcap import McapReader
 from rosbags.typesys import Stores, get_typestore, get_types_from_msg
 from rosbags.typesys.store import Typestore
 
-from hil.interface import Clock, Fleet, LinkState, PoseSnapshot, SafetyEvent, SetpointBatch, VehicleStatus
+from hil.interface import (Clock, Fleet, FleetProxy, LinkState, PoseSnapshot, SafetyEvent, SetpointBatch,
+                           VehicleStatus)
 
 if sys.version_info >= (3, 14):  # pragma: no cover
     from compression import zstd
@@ -1253,68 +1254,40 @@ class _PollingClock:
             i += 1
 
 
-class _WatchedFleet:
+class _WatchedFleet(FleetProxy):
     """A Fleet whose ``status()`` answers, ``events()`` and motion capture are noted by a
     recorder (:meth:`BagRecorder.watch`); the same methods as every Fleet, nothing more."""
 
     def __init__(self, fleet: Fleet, recorder: BagRecorder, mocap_poll_s: float = 0.0) -> None:
-        self._fleet = fleet
+        super().__init__(fleet)
         self._rec = recorder
         recorder._watching = True
         self._clock = _PollingClock(fleet.clock, mocap_poll_s, self._poll) if mocap_poll_s > 0 else fleet.clock
 
     def _poll(self) -> None:
         if not self._rec.closed:
-            self._rec.record_mocap(self._fleet.names, self._fleet.poses())
-
-    @property
-    def names(self) -> tuple[str, ...]:
-        return self._fleet.names
+            self._rec.record_mocap(self._inner.names, self._inner.poses())
 
     @property
     def clock(self) -> Clock:
         return self._clock
 
     def poses(self) -> PoseSnapshot:
-        snap = self._fleet.poses()
+        snap = self._inner.poses()
         if not self._rec.closed:
-            self._rec.record_mocap(self._fleet.names, snap)
+            self._rec.record_mocap(self._inner.names, snap)
         return snap
 
     def status(self) -> tuple[VehicleStatus, ...]:
-        st = self._fleet.status()
+        st = self._inner.status()
         if not self._rec.closed:
-            self._rec.record_status(self._fleet.clock.now(), st)
+            self._rec.record_status(self._inner.clock.now(), st)
         return st
 
-    def arm(self) -> None:
-        self._fleet.arm()
-
-    def takeoff(self, altitude_m: float) -> None:
-        self._fleet.takeoff(altitude_m)
-
-    def send_setpoints(self, setpoints: SetpointBatch) -> None:
-        self._fleet.send_setpoints(setpoints)
-
-    def hold(self, names: tuple[str, ...] | None = None) -> None:
-        self._fleet.hold(names)
-
-    def resume(self, names: tuple[str, ...] | None = None) -> None:
-        self._fleet.resume(names)
-
-    def land(self, names: tuple[str, ...] | None = None) -> None:
-        self._fleet.land(names)
-
-    def emergency_stop(self) -> None:
-        self._fleet.emergency_stop()
-
     def events(self) -> list[SafetyEvent]:
-        evs = self._fleet.events()
+        evs = self._inner.events()
         self._rec._fleet_events = {id(e): e for e in evs}  # the previous call's are handled by now
         return evs
-
-    def close(self) -> None:
-        self._fleet.close()
 
 
 # --- the reader -------------------------------------------------------------------------------

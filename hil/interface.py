@@ -25,6 +25,7 @@ __all__ = [
     "Clock",
     "Fleet",
     "FleetError",
+    "FleetProxy",
     "LinkState",
     "PoseSnapshot",
     "SafetyEvent",
@@ -192,3 +193,52 @@ class Fleet(Protocol):
     def close(self) -> None:
         """Release links and threads; safe to call twice."""
         ...
+
+
+class FleetProxy:
+    """A :class:`Fleet` that passes every call to ``inner``; wrappers (pacing, recording)
+    subclass it and override only what they change, so they keep the whole interface."""
+
+    def __init__(self, inner: Fleet) -> None:
+        self._inner = inner
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return self._inner.names
+
+    @property
+    def clock(self) -> Clock:
+        return self._inner.clock
+
+    def poses(self) -> PoseSnapshot:
+        return self._inner.poses()
+
+    def status(self) -> tuple[VehicleStatus, ...]:
+        return self._inner.status()
+
+    def arm(self) -> None:
+        self._inner.arm()
+
+    def takeoff(self, altitude_m: float) -> None:
+        self._inner.takeoff(altitude_m)
+
+    def send_setpoints(self, setpoints: SetpointBatch) -> None:
+        self._inner.send_setpoints(setpoints)
+
+    def hold(self, names: tuple[str, ...] | None = None) -> None:
+        self._inner.hold(names)
+
+    def resume(self, names: tuple[str, ...] | None = None) -> None:
+        self._inner.resume(names)
+
+    def land(self, names: tuple[str, ...] | None = None) -> None:
+        self._inner.land(names)
+
+    def emergency_stop(self) -> None:
+        self._inner.emergency_stop()
+
+    def events(self) -> list[SafetyEvent]:
+        return self._inner.events()
+
+    def close(self) -> None:
+        self._inner.close()

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import time
 
-from hil.interface import Clock, Fleet, PoseSnapshot, SafetyEvent, SetpointBatch, VehicleStatus
+from hil.interface import Clock, Fleet, FleetProxy, SetpointBatch
 
 __all__ = ["PacedClock", "PacedFleet"]
 
@@ -50,51 +50,17 @@ class PacedClock:
             self.lag_s = max(self.lag_s, -wait)
 
 
-class PacedFleet:
+class PacedFleet(FleetProxy):
     """``fleet`` with its lockstep clock paced to the wall clock."""
 
     def __init__(self, fleet: Fleet) -> None:
-        self._fleet = fleet
+        super().__init__(fleet)
         self._clock = PacedClock(fleet.clock)
-
-    @property
-    def names(self) -> tuple[str, ...]:
-        return self._fleet.names
 
     @property
     def clock(self) -> PacedClock:
         return self._clock
 
-    def poses(self) -> PoseSnapshot:
-        return self._fleet.poses()
-
-    def status(self) -> tuple[VehicleStatus, ...]:
-        return self._fleet.status()
-
-    def arm(self) -> None:
-        self._fleet.arm()
-
-    def takeoff(self, altitude_m: float) -> None:
-        self._fleet.takeoff(altitude_m)
-
     def send_setpoints(self, setpoints: SetpointBatch) -> None:
         self._clock._catch_up()
-        self._fleet.send_setpoints(setpoints)
-
-    def hold(self, names: tuple[str, ...] | None = None) -> None:
-        self._fleet.hold(names)
-
-    def resume(self, names: tuple[str, ...] | None = None) -> None:
-        self._fleet.resume(names)
-
-    def land(self, names: tuple[str, ...] | None = None) -> None:
-        self._fleet.land(names)
-
-    def emergency_stop(self) -> None:
-        self._fleet.emergency_stop()
-
-    def events(self) -> list[SafetyEvent]:
-        return self._fleet.events()
-
-    def close(self) -> None:
-        self._fleet.close()
+        self._inner.send_setpoints(setpoints)
