@@ -146,7 +146,3 @@ def execute(exp: Experiment, backend: str, out: Path, realtime: bool = False, gu
 
 def default_out_dir(exp: Experiment, backend: str) -> Path:
     return Path("runs") / f"{exp.name}-{backend}-seed{exp.seed}"
-
-
-def final_positions(report: dict[str, Any]) -> np.ndarray:
-    return np.array(report["final_positions_m"], dtype=float)
