@@ -109,20 +109,27 @@ class AgentProblem:
         self.n_u = n_u = 3 * t_count
         self.zscale = s.rcol / s.rz
         nrm, off = inner_ball_polytope(s.faces, s.rings)
-        self.nrm, f_count = nrm, nrm.shape[0]
+        self.nrm, self.nrm_t, self.face_off = nrm, np.ascontiguousarray(nrm.T), off
+        f_count = nrm.shape[0]
         g_acc = np.zeros((t_count, f_count, t_count, 3))
         idx = np.arange(t_count)
         g_acc[idx, :, idx, :] = nrm[None]
-        self.g_acc = g_acc.reshape(t_count, f_count, n_u)
-        self.h_acc = np.broadcast_to(off * s.umax, (t_count, f_count)).copy()
         gv = pred.gv[1:t_count]  # velocity rows for k = 1..T-1 (v_T = 0 is an equality)
-        self.g_vel = (gv[:, None, :, None] * nrm[None, :, None, :]).reshape(t_count - 1, f_count,
-                                                                             n_u)
-        self.h_vel = np.broadcast_to(off * s.vmax, (t_count - 1, f_count)).copy()
+        g_vel = gv[:, None, :, None] * nrm[None, :, None, :]
         eye3 = np.eye(3)
         self.g_pos = (pred.gp[1:, None, :, None] * eye3[None, :, None, :]).reshape(3 * t_count,
                                                                                   n_u)
+        # The rows written lazily, one bank: room above, room below, input faces, velocity faces.
+        self.bank = np.vstack([self.g_pos, -self.g_pos, g_acc.reshape(-1, n_u),
+                               g_vel.reshape(-1, n_u)])
+        self.bank_room = np.zeros(self.bank.shape[0])
+        self.bank_room[:6 * t_count] = -1.0  # the room slack's column on the room rows
+        self.h_acc = np.tile(off * s.umax, t_count)
+        self.h_vel = np.tile(off * s.vmax, t_count - 1)
+        self.g_end = np.vstack([self.g_pos[-3:], -self.g_pos[-3:]])
         self.a_eq = (pred.gv[t_count][None, :, None] * eye3[:, None, :]).reshape(3, n_u)
+        self.gv_inner = np.ascontiguousarray(gv)
+        self.knot_t = pred.times[1:, None]
         h_sub = pred.dts / s.subsamples
         self.seg_step = np.repeat(np.arange(t_count), s.subsamples)
         a_agents = 2.0 * s.umax * max(1.0, self.zscale)
@@ -133,6 +140,10 @@ class AgentProblem:
         self.room_lo = np.tile(np.asarray(s.room_lo, float), t_count) + shrink
         self.room_hi = np.tile(np.asarray(s.room_hi, float), t_count) - shrink
         self.cost_u = np.repeat(pred.dts, 3)  # J = sum cost_u * U^2
+        # Variables [U, tau, room, sigma_k...]: the Hessian diagonal and the linear cost, sliced.
+        self.p_diag = np.concatenate([2.0 * self.cost_u, np.full(t_count + 2, 2.0 * _SLACK_EPS)])
+        self.q = np.concatenate([np.zeros(n_u), np.full(2, s.slack_penalty),
+                                 np.full(t_count, 10.0 * s.slack_penalty)])
         self.seg_gp = np.stack([pred.sub_gp[:, :-1], pred.sub_gp[:, 1:]], axis=2).reshape(
             self.S, 2, t_count)
         self.seg_t = np.stack([pred.sub_t[:, :-1], pred.sub_t[:, 1:]], axis=2).reshape(self.S, 2)
@@ -176,14 +187,15 @@ class Obstacles:
 @dataclass(frozen=True)
 class QpSolution:
     """One QP's answer: inputs ``u`` (T, 3), slacks (per step ``sigma`` (T,), terminal ``tau``,
-    room ``room``, m), its model merit, and the rows written (to seed the next solve)."""
+    room ``room``, m), its model merit, the lazily written rows (bool over ``AgentProblem.bank``,
+    to seed the next solve) and the QPs solved."""
 
     u: np.ndarray
     sigma: np.ndarray
     tau: float
     room: float
     model: float
-    rows: tuple[np.ndarray, ...]
+    rows: np.ndarray
     solves: int
 
 
@@ -204,8 +216,9 @@ class AgentPlan:
 
 
 def _norm(x: np.ndarray) -> np.ndarray:
-    """2-norm over the last axis (faster than ``np.linalg.norm`` on small arrays)."""
-    return np.sqrt(np.einsum("...i,...i->...", x, x))
+    """2-norm over the last axis of 3 (faster than ``np.linalg.norm`` on small arrays)."""
+    sq = x * x
+    return np.sqrt(sq[..., 0] + sq[..., 1] + sq[..., 2])
 
 
 def _normals(d_nom: np.ndarray) -> np.ndarray:
@@ -214,7 +227,7 @@ def _normals(d_nom: np.ndarray) -> np.ndarray:
     centre = 0.5 * (d_nom[:, :, 0] + d_nom[:, :, 1])
     norm = _norm(centre)
     tiny = norm < 1e-9
-    if np.any(tiny):
+    if tiny.any():
         w = d_nom[:, :, 1] - d_nom[:, :, 0]
         right = np.stack([w[..., 1], -w[..., 0], np.zeros_like(w[..., 0])], axis=2)
         rn = _norm(right)
@@ -255,152 +268,155 @@ def _qp(s: ScpSettings, p_diag: np.ndarray, q: np.ndarray, g: np.ndarray, h: np.
 def solve_qp(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
              obst: Obstacles | None, nominal: np.ndarray | None,
              trust: tuple[np.ndarray, float] | None = None,
-             rows: tuple[np.ndarray, ...] | None = None,
+             rows: np.ndarray | None = None,
              init: np.ndarray | None = None) -> QpSolution | None:
     """The QP of the module docstring for one agent from state ``x0`` (6,) into the box
     ``lo``..``hi`` (3,), linearised about ``nominal`` check points (S, 2, 3), with the trust region
-    ``(Ubar (T, 3), Delta m/s^2)``. ``rows`` seeds the lazily written rows. Returns None when the
-    back end gives no point, or a point that violates its own rows (a solution is checked, never
-    trusted)."""
+    ``(Ubar (T, 3), Delta m/s^2)``. ``rows`` (bool over ``prob.bank``) seeds the lazily written
+    rows. Returns None when the back end gives no point, or a point that violates its own rows (a
+    solution is checked, never trusted)."""
     s = prob.settings
     t_count, n_u = prob.T, prob.n_u
     p0, v0 = x0[:3], x0[3:]
-    base = (p0 + prob.pred.times[1:, None] * v0).reshape(-1)
+    base = (p0 + prob.knot_t * v0).reshape(-1)
     end_lo, end_hi = np.maximum(lo, prob.room_lo[-3:]), np.minimum(hi, prob.room_hi[-3:])
     bad = end_lo > end_hi
-    if np.any(bad):  # a target outside the room: its point of the room nearest the box
+    if bad.any():  # a target outside the room: its point of the room nearest the box
         mid = np.clip((lo + hi) / 2.0, prob.room_lo[-3:], prob.room_hi[-3:])
         end_lo, end_hi = np.where(bad, mid, end_lo), np.where(bad, mid, end_hi)
-    h_vel = prob.h_vel - (prob.nrm @ v0)[None, :]
-    f_count = prob.nrm.shape[0]
-    if rows is None:
-        acc_on, vel_on = np.zeros((t_count, f_count), bool), np.zeros((t_count - 1, f_count), bool)
-        rhi_on, rlo_on = np.zeros(3 * t_count, bool), np.zeros(3 * t_count, bool)
-    else:
-        acc_on, vel_on, rhi_on, rlo_on = (r.copy() for r in rows)
-    m_count = 0 if obst is None else obst.pts.shape[0]
-    if m_count:
+    h_end = np.concatenate([end_hi - base[-3:], base[-3:] - end_lo])
+    h_bank = np.concatenate([prob.room_hi - base, base - prob.room_lo, prob.h_acc,
+                             prob.h_vel - np.tile(prob.nrm @ v0, t_count - 1)])
+    on = np.zeros(prob.bank.shape[0], bool) if rows is None else rows.copy()
+    sel, w, w_t, rhs_all = None, np.zeros(0), np.zeros(0), np.zeros(0)
+    if obst is not None and obst.pts.shape[0]:
         nom = prob.points(x0, np.zeros((t_count, 3))) if nominal is None else nominal
         d_nom = obst.offsets(nom)
         w = _normals(d_nom) * obst.scale[:, None, :]  # (M, S, 3): row direction in world offsets
-        need = obst.radius > 0.0
-        near = _norm(d_nom).min(axis=2) < obst.radius + s.avoid_margin
-        sel = near & need
+        sel = (_norm(d_nom).min(axis=2) < obst.radius + s.avoid_margin) & (obst.radius > 0.0)
         const = p0 + prob.seg_t[..., None] * v0  # (S, 2, 3) free motion of the check points
         # w . (p_own - p_other) >= R  ->  -w . (seg_gp U) <= w . (const - p_other) - R
-        rhs_all = (np.matmul(const[None] - obst.pts, w[..., None])[..., 0]
-                   - obst.radius[..., None])
-    else:
-        sel = np.zeros((0, prob.S), bool)
-    u_lo, u_hi = np.full(n_u, -s.umax), np.full(n_u, s.umax)
+        w_t = np.ascontiguousarray(w.transpose(1, 2, 0))  # (S, 3, M): batched products over S
+        prod = obst.pts * w[:, :, None, :]
+        rhs_all = (np.matmul(const, w_t).transpose(2, 0, 1) - prod[..., 0] - prod[..., 1]
+                   - prod[..., 2] - obst.radius[..., None])
+    n_max = n_u + 2 + t_count
+    lb, ub = np.zeros(n_max), np.full(n_max, _BIG)
+    lb[:n_u], ub[:n_u] = -s.umax, s.umax
     if trust is not None:
         ubar = trust[0].reshape(-1)
-        u_lo, u_hi = np.maximum(u_lo, ubar - trust[1]), np.minimum(u_hi, ubar + trust[1])
-    solves = 0
-    for _round in range(16):
-        mi, ki = np.nonzero(sel)
-        has = np.zeros(t_count, bool)
-        has[prob.seg_step[ki]] = True
-        steps = np.flatnonzero(has)
-        n_sig = steps.size
-        n_var = n_u + n_sig + 2  # U, sigma per step with rows, tau, room
-        if mi.size:
-            ww = w[mi, ki]  # (P, 3)
-            g_av_u = -(prob.seg_gp[ki][..., None] * ww[:, None, None, :]).reshape(-1, n_u)
-            h_av = rhs_all[mi, ki].reshape(-1)
-            sig_col = np.repeat((np.cumsum(has) - 1)[prob.seg_step[ki]], 2)
-            if ki.min() == 0:  # the start point is given: no row there
-                keep = np.ones(2 * ki.size, bool)
-                keep[0::2] = ki != 0
-                g_av_u, h_av, sig_col = g_av_u[keep], h_av[keep], sig_col[keep]
+        np.maximum(lb[:n_u], ubar - trust[1], out=lb[:n_u])
+        np.minimum(ub[:n_u], ubar + trust[1], out=ub[:n_u])
+    x_init = None
+    if init is not None:
+        x_init = np.zeros(n_max)
+        x_init[:n_u] = init.reshape(-1)
+    for solves in range(1, 17):
+        av = _avoid_rows(prob, w, rhs_all, sel) if sel is not None else None
+        n_sig = 0 if av is None else av[3]
+        n_var = n_u + 2 + n_sig
+        lazy = prob.bank[on]
+        n_lazy = lazy.shape[0]
+        n_av = 0 if av is None else av[1].size
+        g = np.zeros((6 + n_lazy + n_av, n_var))
+        g[:6, :n_u] = prob.g_end
+        g[:6, n_u] = -1.0  # tau on the terminal box
+        g[6:6 + n_lazy, :n_u] = lazy
+        g[6:6 + n_lazy, n_u + 1] = prob.bank_room[on]
+        if av is None:
+            h = np.concatenate([h_end, h_bank[on]])
         else:
-            g_av_u, h_av, sig_col = np.zeros((0, n_u)), np.zeros(0), np.zeros(0, int)
-        g_end = prob.g_pos[-3:]
-        blocks_u = [g_end, -g_end, prob.g_pos[rhi_on], -prob.g_pos[rlo_on],
-                    prob.g_acc[acc_on], prob.g_vel[vel_on],
-                    g_av_u]
-        h = np.concatenate([end_hi - base[-3:], base[-3:] - end_lo,
-                            (prob.room_hi - base)[rhi_on], (base - prob.room_lo)[rlo_on],
-                            prob.h_acc[acc_on], h_vel[vel_on], h_av])
-        g = np.zeros((h.size, n_var))
-        row = 0
-        for blk in blocks_u:
-            g[row:row + blk.shape[0], :n_u] = blk
-            row += blk.shape[0]
-        g[0:6, n_u + n_sig] = -1.0  # tau on the terminal box
-        n_room = int(rhi_on.sum() + rlo_on.sum())
-        g[6:6 + n_room, n_u + n_sig + 1] = -1.0
-        if sig_col.size:
-            g[h.size - sig_col.size + np.arange(sig_col.size), n_u + sig_col] = -1.0
+            g[6 + n_lazy:, :n_u] = av[0]
+            g[6 + n_lazy + np.arange(n_av), n_u + 2 + av[2]] = -1.0
+            h = np.concatenate([h_end, h_bank[on], av[1]])
         a_eq = np.zeros((3, n_var))
         a_eq[:, :n_u] = prob.a_eq
         b_eq = -v0
-        p_diag = np.concatenate([2.0 * prob.cost_u, np.full(n_sig + 2, 2.0 * _SLACK_EPS)])
-        q = np.concatenate([np.zeros(n_u), np.full(n_sig, 10.0 * s.slack_penalty),
-                            np.full(2, s.slack_penalty)])
-        lb = np.concatenate([u_lo, np.zeros(n_sig + 2)])
-        ub = np.concatenate([u_hi, np.full(n_sig + 2, _BIG)])
-        x_init = None if init is None else np.concatenate([init.reshape(-1), np.zeros(n_sig + 2)])
-        x = _qp(s, p_diag, q, g, h, a_eq, b_eq, lb, ub, x_init)
-        solves += 1
-        if x is None or not _own_rows_hold(x, g, h, a_eq, b_eq, lb, ub):
+        lb_v, ub_v = lb[:n_var], ub[:n_var]
+        x = _qp(s, prob.p_diag[:n_var], prob.q[:n_var], g, h, a_eq, b_eq, lb_v, ub_v,
+                None if x_init is None else x_init[:n_var])
+        if x is None or not _own_rows_hold(x, g, h, a_eq, b_eq, lb_v, ub_v):
             return None
         u = x[:n_u].reshape(t_count, 3)
-        sig_steps = x[n_u:n_u + n_sig]
-        tau, room = float(x[n_u + n_sig]), float(x[n_u + n_sig + 1])
-        p_k, v_k = prob.knots(x0, u)
-        pos = p_k[1:].reshape(-1)
-        added = False
-        for on, bad_now in (
-                (acc_on, _cuts(prob, u, s.umax)),
-                (vel_on, _cuts(prob, v_k[1:-1], s.vmax)),
-                (rhi_on, pos > prob.room_hi + room + _TOL),
-                (rlo_on, pos < prob.room_lo - room - _TOL)):
-            new = bad_now & ~on
-            if np.any(new):
-                on |= new
-                added = True
-        if m_count:
-            missed = _uncertified(obst, w, rhs_all, prob, u) & ~sel
-            if np.any(missed):
+        tau, room = float(x[n_u]), float(x[n_u + 1])
+        new = _lazy_violations(prob, base + prob.g_pos @ x[:n_u], u,
+                               v0 + prob.gv_inner @ u, room) & ~on
+        added = bool(new.any())
+        on |= new
+        if sel is not None:
+            missed = _uncertified(obst, w_t, rhs_all, prob, u) & ~sel
+            if missed.any():
                 sel |= missed
                 added = True
         if not added:
             sigma = np.zeros(t_count)
-            sigma[steps] = sig_steps
-            sigma = np.where(sigma > _TOL, sigma, 0.0)
+            if av is not None:
+                sigma[av[4]] = x[n_u + 2:]
+            sigma[sigma <= _TOL] = 0.0
             model = (prob.energy(u) + 10.0 * s.slack_penalty * float(sigma.sum())
                      + s.slack_penalty * (max(tau, 0.0) + max(room, 0.0)))
             return QpSolution(u, sigma, tau if tau > _TOL else 0.0, room if room > _TOL else 0.0,
-                              model, (acc_on, vel_on, rhi_on, rlo_on), solves)
+                              model, on, solves)
     return None
 
 
-def _cuts(prob: AgentProblem, x: np.ndarray, bound: float) -> np.ndarray:
-    """(K, F) the polytope faces to write for vectors ``x`` (K, 3) over the 2-norm ``bound``:
-    every face the vector violates, on the rows whose true norm exceeds the bound."""
-    over = _norm(x) > bound * (1 + _NORM_RTOL)
-    faces = (x @ prob.nrm.T) > prob.h_acc[0] / prob.settings.umax * bound
-    return faces & over[:, None]
+def _avoid_rows(prob: AgentProblem, w: np.ndarray, rhs_all: np.ndarray, sel: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, np.ndarray] | None:
+    """The avoidance rows of the segments ``sel`` (M, S): their input part (P, n_u), right-hand
+    sides (P,), slack column of each (P,), the number of slack columns and the step of each
+    column; None when no segment is selected. The start point (given) has no row."""
+    mi, ki = np.nonzero(sel)
+    if mi.size == 0:
+        return None
+    has = np.zeros(prob.T, bool)
+    has[prob.seg_step[ki]] = True
+    steps = np.flatnonzero(has)
+    ww = w[mi, ki]  # (P, 3)
+    g_u = -(prob.seg_gp[ki][..., None] * ww[:, None, None, :]).reshape(-1, prob.n_u)
+    h_av = rhs_all[mi, ki].reshape(-1)
+    col = np.repeat((np.cumsum(has) - 1)[prob.seg_step[ki]], 2)
+    if ki.min() == 0:
+        keep = ~prob.skip[ki].reshape(-1)
+        g_u, h_av, col = g_u[keep], h_av[keep], col[keep]
+    return g_u, h_av, col, steps.size, steps
+
+
+def _lazy_violations(prob: AgentProblem, pos: np.ndarray, u: np.ndarray, vel: np.ndarray,
+                     room: float) -> np.ndarray:
+    """Over ``prob.bank``: the rows violated by knot positions ``pos`` (3T,), inputs ``u`` (T, 3)
+    and inner velocities ``vel`` (T-1, 3) with room slack ``room``: room bounds, and every face a
+    vector violates on the rows whose true 2-norm exceeds its bound."""
+    out = np.zeros(prob.bank.shape[0], bool)
+    n3 = pos.size
+    np.greater(pos, prob.room_hi + (room + _TOL), out=out[:n3])
+    np.less(pos, prob.room_lo - (room + _TOL), out=out[n3:2 * n3])
+    f_count = prob.face_off.size
+    start = 2 * n3
+    for x, bound in ((u, prob.settings.umax), (vel, prob.settings.vmax)):
+        over = np.flatnonzero(_norm(x) > bound * (1 + _NORM_RTOL))
+        if over.size:
+            block = out[start:start + x.shape[0] * f_count].reshape(x.shape[0], f_count)
+            block[over] = x[over] @ prob.nrm_t > prob.face_off * bound
+        start += x.shape[0] * f_count
+    return out
 
 
 def _own_rows_hold(x: np.ndarray, g: np.ndarray, h: np.ndarray, a: np.ndarray, b: np.ndarray,
                    lb: np.ndarray, ub: np.ndarray) -> bool:
     """The back end's point meets the rows it was given (garbage or a wrong 'solved' is caught)."""
-    tol = 1e-6 * (1.0 + np.abs(h))
-    return bool(np.all(g @ x - h <= tol) and np.all(np.abs(a @ x - b) <= 1e-6)
-                and np.all(x >= lb - 1e-6) and np.all(x <= ub + 1e-6))
+    return bool((g @ x - h <= 1e-6 * (1.0 + np.abs(h))).all()
+                and (np.abs(a @ x - b) <= 1e-6).all()
+                and (x >= lb - 1e-6).all() and (x <= ub + 1e-6).all())
 
 
-def _uncertified(obst: Obstacles, w: np.ndarray, rhs: np.ndarray, prob: AgentProblem,
+def _uncertified(obst: Obstacles, w_t: np.ndarray, rhs: np.ndarray, prob: AgentProblem,
                  u: np.ndarray) -> np.ndarray:
-    """(M, S) segments whose row (directions ``w`` (M, S, 3), right-hand sides ``rhs``
+    """(M, S) segments whose row (directions ``w_t`` (S, 3, M), right-hand sides ``rhs``
     (M, S, 2)) the inputs ``u`` violate: the rows to add."""
     own = (prob.seg_flat @ u).reshape(prob.S, 2, 3)  # input part of the own check points
-    lhs = -np.matmul(own[None], w[..., None])[..., 0]
-    short = lhs - rhs > _TOL
-    short[:, prob.skip] = False
-    return short.any(axis=2) & (obst.radius > 0.0)
+    short = -np.matmul(own, w_t) - rhs.transpose(1, 2, 0) > _TOL  # (S, 2, M)
+    short[prob.skip] = False
+    return short.any(axis=1).T & (obst.radius > 0.0)
 
 
 def true_violation(prob: AgentProblem, own: np.ndarray, obst: Obstacles | None) -> np.ndarray:
@@ -412,8 +428,7 @@ def true_violation(prob: AgentProblem, own: np.ndarray, obst: Obstacles | None) 
     dist = _norm(obst.offsets(own))  # (M, S, 2)
     dist[:, prob.skip] = np.inf
     short = np.maximum(obst.radius - dist.min(axis=2), 0.0).max(axis=0)  # (S,)
-    np.maximum.at(out, prob.seg_step, short)
-    return out
+    return short.reshape(prob.T, -1).max(axis=1)  # the segments of a step are consecutive
 
 
 def solve_agent(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
