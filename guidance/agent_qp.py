@@ -56,6 +56,7 @@ import qpsolvers
 
 from guidance.dynamics import Prediction
 from guidance.scp_types import ScpSettings
+from guidance.separation import norm3
 
 __all__ = ["inner_ball_polytope", "AgentProblem", "Obstacles", "AgentPlan", "solve_agent",
            "solve_qp", "QpSolution"]
@@ -66,6 +67,7 @@ _TOL = 1e-6  # m: tolerance of the solution checks
 _NORM_RTOL = 1e-7  # relative tolerance of the true-norm checks
 _SLACK_EPS = 1.0  # quadratic weight on the slacks, 1/m^2 (positive-definite Hessian)
 _BIG = np.inf  # no upper bound on a slack
+_STALL = 1e-2  # SCP stops when the predicted decrease is below this fraction of the merit
 
 
 def inner_ball_polytope(faces: int, rings: int) -> tuple[np.ndarray, np.ndarray]:
@@ -203,7 +205,8 @@ class QpSolution:
 class AgentPlan:
     """Result of :func:`solve_agent`: inputs ``u`` (T, 3) m/s^2 (None: no QP solution), the
     largest avoidance slack and the first step that needed one, terminal and room slacks (m),
-    QPs solved, SCP iterations, and whether the plan stopped moving (``converged``)."""
+    QPs solved, SCP iterations, whether the plan stopped moving (``converged``), and the lazily
+    written rows of its last QP (to seed the agent's next solve on the same grid)."""
 
     u: np.ndarray | None
     sigma: float
@@ -213,24 +216,19 @@ class AgentPlan:
     solves: int
     iterations: int
     converged: bool
-
-
-def _norm(x: np.ndarray) -> np.ndarray:
-    """2-norm over the last axis of 3 (faster than ``np.linalg.norm`` on small arrays)."""
-    sq = x * x
-    return np.sqrt(sq[..., 0] + sq[..., 1] + sq[..., 2])
+    rows: np.ndarray | None = None
 
 
 def _normals(d_nom: np.ndarray) -> np.ndarray:
     """Unit normals (M, S, 3) from nominal scaled offsets (M, S, 2, 3): the offset at the middle of
     each segment; where it vanishes, the right-hand perpendicular of the relative motion."""
     centre = 0.5 * (d_nom[:, :, 0] + d_nom[:, :, 1])
-    norm = _norm(centre)
+    norm = norm3(centre)
     tiny = norm < 1e-9
     if tiny.any():
         w = d_nom[:, :, 1] - d_nom[:, :, 0]
         right = np.stack([w[..., 1], -w[..., 0], np.zeros_like(w[..., 0])], axis=2)
-        rn = _norm(right)
+        rn = norm3(right)
         fallback = np.where((rn > 1e-12)[..., None], right / np.maximum(rn, 1e-12)[..., None],
                             np.array([1.0, 0.0, 0.0]))
         centre = np.where(tiny[..., None], fallback, centre)
@@ -260,7 +258,7 @@ def _qp(s: ScpSettings, p_diag: np.ndarray, q: np.ndarray, g: np.ndarray, h: np.
     except Exception as exc:  # noqa: BLE001 - a solver failure is no solution, not a crash
         log.debug("QP solver %s raised %s", s.solver, exc)
         return None
-    if not sol.found or sol.x is None or not np.all(np.isfinite(sol.x)):
+    if not sol.found or sol.x is None or not np.isfinite(sol.x).all():
         return None
     return np.asarray(sol.x, dtype=float)
 
@@ -286,14 +284,14 @@ def solve_qp(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
         end_lo, end_hi = np.where(bad, mid, end_lo), np.where(bad, mid, end_hi)
     h_end = np.concatenate([end_hi - base[-3:], base[-3:] - end_lo])
     h_bank = np.concatenate([prob.room_hi - base, base - prob.room_lo, prob.h_acc,
-                             prob.h_vel - np.tile(prob.nrm @ v0, t_count - 1)])
+                             (prob.h_vel.reshape(t_count - 1, -1) - prob.nrm @ v0).reshape(-1)])
     on = np.zeros(prob.bank.shape[0], bool) if rows is None else rows.copy()
     sel, w, w_t, rhs_all = None, np.zeros(0), np.zeros(0), np.zeros(0)
     if obst is not None and obst.pts.shape[0]:
         nom = prob.points(x0, np.zeros((t_count, 3))) if nominal is None else nominal
         d_nom = obst.offsets(nom)
         w = _normals(d_nom) * obst.scale[:, None, :]  # (M, S, 3): row direction in world offsets
-        sel = (_norm(d_nom).min(axis=2) < obst.radius + s.avoid_margin) & (obst.radius > 0.0)
+        sel = (norm3(d_nom).min(axis=2) < obst.radius + s.avoid_margin) & (obst.radius > 0.0)
         const = p0 + prob.seg_t[..., None] * v0  # (S, 2, 3) free motion of the check points
         # w . (p_own - p_other) >= R  ->  -w . (seg_gp U) <= w . (const - p_other) - R
         w_t = np.ascontiguousarray(w.transpose(1, 2, 0))  # (S, 3, M): batched products over S
@@ -393,7 +391,7 @@ def _lazy_violations(prob: AgentProblem, pos: np.ndarray, u: np.ndarray, vel: np
     f_count = prob.face_off.size
     start = 2 * n3
     for x, bound in ((u, prob.settings.umax), (vel, prob.settings.vmax)):
-        over = np.flatnonzero(_norm(x) > bound * (1 + _NORM_RTOL))
+        over = np.flatnonzero(norm3(x) > bound * (1 + _NORM_RTOL))
         if over.size:
             block = out[start:start + x.shape[0] * f_count].reshape(x.shape[0], f_count)
             block[over] = x[over] @ prob.nrm_t > prob.face_off * bound
@@ -425,7 +423,7 @@ def true_violation(prob: AgentProblem, own: np.ndarray, obst: Obstacles | None) 
     out = np.zeros(prob.T)
     if obst is None or obst.pts.shape[0] == 0:
         return out
-    dist = _norm(obst.offsets(own))  # (M, S, 2)
+    dist = norm3(obst.offsets(own))  # (M, S, 2)
     dist[:, prob.skip] = np.inf
     short = np.maximum(obst.radius - dist.min(axis=2), 0.0).max(axis=0)  # (S,)
     return short.reshape(prob.T, -1).max(axis=1)  # the segments of a step are consecutive
@@ -433,14 +431,19 @@ def true_violation(prob: AgentProblem, own: np.ndarray, obst: Obstacles | None) 
 
 def solve_agent(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
                 obst: Obstacles | None = None, nominal: np.ndarray | None = None,
-                u_init: np.ndarray | None = None) -> AgentPlan:
+                u_init: np.ndarray | None = None, rows: np.ndarray | None = None) -> AgentPlan:
     """SCP for one agent (module docstring) from state ``x0`` (6,) into ``lo``..``hi`` (3,) m,
     avoiding ``obst`` (fixed), linearised first about ``nominal`` (S, 2, 3) (default: the plan of
-    ``u_init``, or of zero inputs). Never raises for an infeasible problem: ``u`` is None when no
-    QP had a solution."""
+    ``u_init``, or of zero inputs); ``rows`` seeds the lazily written rows (an earlier plan's
+    ``rows`` on this grid). Never raises for an infeasible problem: ``u`` is None when no QP had a
+    solution. An agent at rest inside its box and the room, with every check point of staying put
+    clear of ``obst``, stays: zero inputs cost nothing and violate nothing, the optimum without a
+    QP (certified by the caller like every plan)."""
     s = prob.settings
     x0 = np.asarray(x0, dtype=float)
     rho = s.slack_penalty
+    if _stays(prob, x0, lo, hi, obst):
+        return AgentPlan(np.zeros((prob.T, 3)), 0.0, -1, 0.0, 0.0, 0, 0, True, rows)
 
     def merit(pts_u: np.ndarray, u: np.ndarray, tau: float, room: float) -> float:
         """The true merit of inputs ``u`` with check points ``pts_u``: energy plus the penalties
@@ -450,7 +453,7 @@ def solve_agent(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarr
 
     if nominal is None and u_init is not None:
         nominal = prob.points(x0, u_init)
-    sol = solve_qp(prob, x0, lo, hi, obst, nominal, None, None, u_init)
+    sol = solve_qp(prob, x0, lo, hi, obst, nominal, None, rows, u_init)
     if sol is None:
         return AgentPlan(None, 0.0, -1, 0.0, 0.0, 1, 1, False)
     solves, iters = sol.solves, 1
@@ -470,7 +473,7 @@ def solve_agent(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarr
             continue
         solves += trial.solves
         predicted = true_here - trial.model
-        if predicted <= 1e-2 * true_here + 1e-6:
+        if predicted <= _STALL * true_here + 1e-6:
             converged = True  # nothing left to gain inside the trust region
             break
         new_pts = prob.points(x0, trial.u)
@@ -488,4 +491,18 @@ def solve_agent(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarr
         converged = change <= s.eps and best.sigma.max() <= _TOL
     k_sig = np.flatnonzero(best.sigma > _TOL)
     return AgentPlan(best.u, float(best.sigma.max()), int(k_sig[0]) if k_sig.size else -1,
-                     best.tau, best.room, solves, iters, converged)
+                     best.tau, best.room, solves, iters, converged, best.rows)
+
+
+def _stays(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+           obst: Obstacles | None) -> bool:
+    """Zero inputs are feasible with zero slack: at rest, inside the box ``lo``..``hi`` and the
+    (shrunk) room at every knot, every check point of the hold at least the inflated radius from
+    ``obst``."""
+    p0 = x0[:3]
+    if (x0[3:] != 0.0).any() or (p0 < lo).any() or (p0 > hi).any():
+        return False
+    if (prob.room_lo > np.tile(p0, prob.T)).any() or (prob.room_hi < np.tile(p0, prob.T)).any():
+        return False
+    hold = np.broadcast_to(p0, (prob.S, 2, 3))
+    return not true_violation(prob, hold, obst).any()

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["axis_scale", "scaled_separation", "vertical_radius_for"]
+__all__ = ["axis_scale", "norm3", "scaled_separation", "vertical_radius_for"]
 
 
 def vertical_radius_for(separation: str, radius: float, downwash_radius: float | None) -> float:
@@ -39,6 +39,13 @@ def axis_scale(radius: float, vertical_radius: float | None = None) -> np.ndarra
     if not (radius > 0.0 and rz > 0.0):
         raise ValueError(f"radii must be positive, got {radius} m and {rz} m")
     return np.array([1.0, 1.0, float(radius) / float(rz)])
+
+
+def norm3(x: np.ndarray) -> np.ndarray:
+    """Euclidean norm over a last axis of length 3 (m for offsets); several times faster than
+    ``np.linalg.norm`` on the small arrays of the planner's inner loop."""
+    sq = x * x
+    return np.sqrt(sq[..., 0] + sq[..., 1] + sq[..., 2])
 
 
 def scaled_separation(d: np.ndarray, radius: float, vertical_radius: float | None = None

@@ -43,6 +43,7 @@ import numpy as np
 from guidance.agent_qp import AgentPlan, AgentProblem, Obstacles, solve_agent
 from guidance.certificate import certify, certify_bars
 from guidance.scp_types import InfeasibilityEvent
+from guidance.separation import norm3
 from guidance.trajectory import Trajectory
 
 __all__ = ["SwarmProblem", "SwarmResult", "solve_swarm"]
@@ -190,7 +191,7 @@ def _obstacles(st: _State, j: int) -> Obstacles | None:
     ids = np.flatnonzero(st.avoid[j] & near & sp.included)
     ids = ids[ids != j]
     if ids.size:  # near at the same time, not only in space
-        d = np.linalg.norm((st.pts[j][None] - st.pts[ids]) * [1, 1, prob.zscale], axis=3)
+        d = norm3((st.pts[j][None] - st.pts[ids]) * [1, 1, prob.zscale])
         ids = ids[d.min(axis=(1, 2)) < reach + s.vmax * float(prob.pred.dts.max())]
     bars = np.flatnonzero(sp.bar_mask[j]) if sp.bars_xy.shape[0] else np.zeros(0, int)
     if bars.size:
@@ -226,15 +227,15 @@ def _keep_right(st: _State, pts: np.ndarray, obst: Obstacles) -> np.ndarray:
     crossing at once form a roundabout."""
     d = obst.offsets(pts)  # (M, S, 2, 3) scaled
     mid = 0.5 * (d[:, :, 0] + d[:, :, 1])
-    close = (np.linalg.norm(mid, axis=2) < obst.radius) & (obst.radius > 0.0)
-    if not np.any(close):
+    close = (norm3(mid) < obst.radius) & (obst.radius > 0.0)
+    if not close.any():
         return pts
     motion = d[:, :, 1, :2] - d[:, :, 0, :2]  # relative motion over the segment (a bar: own)
     right = np.stack([motion[..., 1], -motion[..., 0]], axis=2)
     away = mid[..., :2]
-    push = np.where((np.linalg.norm(right, axis=2) > 1e-9)[..., None], right, away)
-    push = push / np.maximum(np.linalg.norm(push, axis=2, keepdims=True), 1e-12)
-    push = np.where(np.linalg.norm(push, axis=2, keepdims=True) > 0.5, push, [1.0, 0.0])
+    push = np.where((np.hypot(right[..., 0], right[..., 1]) > 1e-9)[..., None], right, away)
+    push = push / np.maximum(np.hypot(push[..., 0], push[..., 1]), 1e-12)[..., None]
+    push = np.where((np.hypot(push[..., 0], push[..., 1]) > 0.5)[..., None], push, [1.0, 0.0])
     shift = np.sum(np.where(close[..., None], push, 0.0), axis=0)  # (S, 2)
     shift /= np.maximum(np.linalg.norm(shift, axis=1, keepdims=True), 1e-12)
     # Smooth in time: a triangle window as wide as the conflict is long (at least 2 s a side).
@@ -278,8 +279,9 @@ def _solve(st: _State, j: int, avoiding: bool) -> None:
         st.bent[j] = True
     elif obst is not None:
         nominal = st.pts[j]
+    before = st.plans.get(j)
     plan = solve_agent(prob, sp.x0s[j], sp.lo[j], sp.hi[j], obst, nominal,
-                       st.u[j] if avoiding else None)
+                       st.u[j] if avoiding else None, None if before is None else before.rows)
     st.solves[j] += plan.solves
     st.plans[j] = plan
     if plan.u is None:

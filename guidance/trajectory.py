@@ -47,9 +47,10 @@ class Trajectory:
                 f"times ({t.size}), positions ({p.shape[0]}), velocities ({v.shape[0]}) and "
                 f"accelerations ({a.shape[0]}) must have the same number of knots"
             )
-        if not all(np.all(np.isfinite(x)) for x in (t, p, v, a)):
+        if not (np.isfinite(t).all() and np.isfinite(p).all() and np.isfinite(v).all()
+                and np.isfinite(a).all()):
             raise ValueError("trajectory values must be finite")
-        if t.size > 1 and not np.all(np.diff(t) > 0.0):
+        if t.size > 1 and not (t[1:] > t[:-1]).all():
             raise ValueError("knot times must be strictly increasing")
         for arr in (t, p, v, a):
             arr.setflags(write=False)
