@@ -309,13 +309,14 @@ def solve_qp(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
     if init is not None:
         x_init = np.zeros(n_max)
         x_init[:n_u] = init.reshape(-1)
+    av, fresh = None, sel is not None
     for solves in range(1, 17):
-        av = _avoid_rows(prob, w, rhs_all, sel) if sel is not None else None
-        n_sig = 0 if av is None else av[3]
-        n_var = n_u + 2 + n_sig
+        if fresh:  # the avoidance rows change only when rows are added to ``sel``
+            av, fresh = _avoid_rows(prob, w, rhs_all, sel), False
+        n_var = n_u + 2 + (0 if av is None else av.steps.size)
         lazy = prob.bank[on]
         n_lazy = lazy.shape[0]
-        n_av = 0 if av is None else av[1].size
+        n_av = 0 if av is None else av.h.size
         g = np.zeros((6 + n_lazy + n_av, n_var))
         g[:6, :n_u] = prob.g_end
         g[:6, n_u] = -1.0  # tau on the terminal box
@@ -324,9 +325,9 @@ def solve_qp(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
         if av is None:
             h = np.concatenate([h_end, h_bank[on]])
         else:
-            g[6 + n_lazy:, :n_u] = av[0]
-            g[6 + n_lazy + np.arange(n_av), n_u + 2 + av[2]] = -1.0
-            h = np.concatenate([h_end, h_bank[on], av[1]])
+            g[6 + n_lazy:, :n_u] = av.g_u
+            g[6 + n_lazy + np.arange(n_av), n_u + 2 + av.col] = -1.0
+            h = np.concatenate([h_end, h_bank[on], av.h])
         a_eq = np.zeros((3, n_var))
         a_eq[:, :n_u] = prob.a_eq
         b_eq = -v0
@@ -345,11 +346,11 @@ def solve_qp(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
             missed = _uncertified(obst, w_t, rhs_all, prob, u) & ~sel
             if missed.any():
                 sel |= missed
-                added = True
+                added = fresh = True
         if not added:
             sigma = np.zeros(t_count)
             if av is not None:
-                sigma[av[4]] = x[n_u + 2:]
+                sigma[av.steps] = x[n_u + 2:]
             sigma[sigma <= _TOL] = 0.0
             model = (prob.energy(u) + 10.0 * s.slack_penalty * float(sigma.sum())
                      + s.slack_penalty * (max(tau, 0.0) + max(room, 0.0)))
@@ -358,11 +359,21 @@ def solve_qp(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
     return None
 
 
+@dataclass(frozen=True)
+class _AvoidRows:
+    """Avoidance rows of a QP: input part ``g_u`` (P, 3T), right-hand sides ``h`` (P,) m, the
+    slack column of each row ``col`` (P,), and the step of each slack column ``steps``."""
+
+    g_u: np.ndarray
+    h: np.ndarray
+    col: np.ndarray
+    steps: np.ndarray
+
+
 def _avoid_rows(prob: AgentProblem, w: np.ndarray, rhs_all: np.ndarray, sel: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, np.ndarray] | None:
-    """The avoidance rows of the segments ``sel`` (M, S): their input part (P, n_u), right-hand
-    sides (P,), slack column of each (P,), the number of slack columns and the step of each
-    column; None when no segment is selected. The start point (given) has no row."""
+                ) -> _AvoidRows | None:
+    """The avoidance rows of the segments ``sel`` (M, S), both ends of each (the start point,
+    given, has none); None when no segment is selected."""
     mi, ki = np.nonzero(sel)
     if mi.size == 0:
         return None
@@ -376,7 +387,7 @@ def _avoid_rows(prob: AgentProblem, w: np.ndarray, rhs_all: np.ndarray, sel: np.
     if ki.min() == 0:
         keep = ~prob.skip[ki].reshape(-1)
         g_u, h_av, col = g_u[keep], h_av[keep], col[keep]
-    return g_u, h_av, col, steps.size, steps
+    return _AvoidRows(g_u, h_av, col, steps)
 
 
 def _lazy_violations(prob: AgentProblem, pos: np.ndarray, u: np.ndarray, vel: np.ndarray,
