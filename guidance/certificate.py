@@ -226,16 +226,21 @@ def _pieces(trajs: Sequence[Trajectory], t_from: float, t_to: float, zscale: flo
     u, h = grid[:-1], np.diff(grid)
     n, m = len(trajs), u.size
     p, v, a = np.zeros((n, m, 3)), np.zeros((n, m, 3)), np.zeros((n, m, 3))
+    groups: dict[bytes, list[int]] = {}  # trajectories on the same knots, evaluated together
     for r, tr in enumerate(trajs):
-        k = np.searchsorted(tr.times, u, side="right") - 1
-        moving = (k >= 0) & (k < tr.times.size - 1)
-        kk = np.clip(k, 0, tr.times.size - 1)
-        tau = np.where(moving, u - tr.times[kk], 0.0)[:, None]
-        acc = np.where(moving[:, None], tr.accelerations[kk], 0.0)
-        vel = np.where(moving[:, None], tr.velocities[kk], 0.0)
-        p[r] = tr.positions[kk] + tau * vel + 0.5 * tau**2 * acc
-        v[r] = vel + tau * acc
-        a[r] = acc
+        groups.setdefault(tr.times.tobytes(), []).append(r)
+    for rows in groups.values():
+        times = trajs[rows[0]].times
+        k = np.searchsorted(times, u, side="right") - 1
+        moving = ((k >= 0) & (k < times.size - 1))[None, :, None]
+        kk = np.clip(k, 0, times.size - 1)
+        tau = np.where(moving[0], (u - times[kk])[:, None], 0.0)[None]
+        acc = np.where(moving, np.stack([trajs[r].accelerations for r in rows])[:, kk], 0.0)
+        vel = np.where(moving, np.stack([trajs[r].velocities for r in rows])[:, kk], 0.0)
+        p[rows] = (np.stack([trajs[r].positions for r in rows])[:, kk] + tau * vel
+                   + 0.5 * tau**2 * acc)
+        v[rows] = vel + tau * acc
+        a[rows] = acc
     scale = np.array([1.0, 1.0, zscale])
     return _Pieces(u, h, p * scale, v * scale, a * scale)
 
