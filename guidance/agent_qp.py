@@ -174,16 +174,23 @@ class Obstacles:
     """What one agent must avoid, on its problem's grid: check points ``pts`` (M, S, 2, 3) of the
     others (a bar: its axis at z = 0), required scaled distance ``radius`` (M, S) m (inflated; 0
     where nothing is required, e.g. past the horizon), offset ``scale`` (M, 3) (an agent:
-    ``(1, 1, R/Rz)``, a bar: ``(1, 1, 0)``) and ``label`` (M,) (agent index, or ``-1 - bar``)."""
+    ``(1, 1, R/Rz)``, a bar: ``(1, 1, 0)``: only the vertical axis is scaled) and ``label`` (M,)
+    (agent index, or ``-1 - bar``)."""
 
     pts: np.ndarray
     radius: np.ndarray
     scale: np.ndarray
     label: np.ndarray
 
+    def __post_init__(self) -> None:
+        if (self.scale[:, :2] != 1.0).any():
+            raise ValueError("Obstacles.scale: the horizontal scale must be 1 (only z is scaled)")
+
     def offsets(self, own: np.ndarray) -> np.ndarray:
         """Scaled offsets (M, S, 2, 3) from the others to ``own`` check points (S, 2, 3)."""
-        return (own[None] - self.pts) * self.scale[:, None, None, :]
+        d = own[None] - self.pts
+        d[..., 2] *= self.scale[:, 2, None, None]
+        return d
 
 
 @dataclass(frozen=True)
@@ -290,14 +297,16 @@ def solve_qp(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
     if obst is not None and obst.pts.shape[0]:
         nom = prob.points(x0, np.zeros((t_count, 3))) if nominal is None else nominal
         d_nom = obst.offsets(nom)
-        w = _normals(d_nom) * obst.scale[:, None, :]  # (M, S, 3): row direction in world offsets
-        sel = (norm3(d_nom).min(axis=2) < obst.radius + s.avoid_margin) & (obst.radius > 0.0)
+        w = _normals(d_nom)
+        w[..., 2] *= obst.scale[:, 2, None]  # (M, S, 3): row direction in world offsets
+        sq = d_nom * d_nom
+        near2 = (sq[..., 0] + sq[..., 1] + sq[..., 2]).min(axis=2)
+        sel = (near2 < (obst.radius + s.avoid_margin) ** 2) & (obst.radius > 0.0)
         const = p0 + prob.seg_t[..., None] * v0  # (S, 2, 3) free motion of the check points
         # w . (p_own - p_other) >= R  ->  -w . (seg_gp U) <= w . (const - p_other) - R
         w_t = np.ascontiguousarray(w.transpose(1, 2, 0))  # (S, 3, M): batched products over S
-        prod = obst.pts * w[:, :, None, :]
-        rhs_all = (np.matmul(const, w_t).transpose(2, 0, 1) - prod[..., 0] - prod[..., 1]
-                   - prod[..., 2] - obst.radius[..., None])
+        other = sum(obst.pts[..., c] * w[:, :, c, None] for c in range(3))  # (M, S, 2)
+        rhs_all = np.matmul(const, w_t).transpose(2, 0, 1) - other - obst.radius[..., None]
     n_max = n_u + 2 + t_count
     lb, ub = np.zeros(n_max), np.full(n_max, _BIG)
     lb[:n_u], ub[:n_u] = -s.umax, s.umax
@@ -380,8 +389,12 @@ def _avoid_rows(prob: AgentProblem, w: np.ndarray, rhs_all: np.ndarray, sel: np.
     has = np.zeros(prob.T, bool)
     has[prob.seg_step[ki]] = True
     steps = np.flatnonzero(has)
-    ww = w[mi, ki]  # (P, 3)
-    g_u = -(prob.seg_gp[ki][..., None] * ww[:, None, None, :]).reshape(-1, prob.n_u)
+    gp = prob.seg_gp[ki].reshape(-1, prob.T)  # (2P, T): both ends of each segment
+    ww = -np.repeat(w[mi, ki], 2, axis=0)  # (2P, 3)
+    g_u = np.empty((gp.shape[0], prob.T, 3))
+    for c in range(3):  # three 2-D products: much cheaper than one broadcast over a last axis of 3
+        np.multiply(gp, ww[:, c, None], out=g_u[:, :, c])
+    g_u = g_u.reshape(-1, prob.n_u)
     h_av = rhs_all[mi, ki].reshape(-1)
     col = np.repeat((np.cumsum(has) - 1)[prob.seg_step[ki]], 2)
     if ki.min() == 0:
