@@ -154,7 +154,7 @@ def qp_times(repeats: int, sample: int) -> None:
     pick = rng.choice(len(captured), size=min(sample, len(captured)), replace=False)
     cv_times = []
     for k in pick:
-        _, p_diag, q, g, h, a, b, lb, ub, _ = captured[k]
+        _, p_diag, q, g, h, a, b, lb, ub = captured[k][:9]
         x = cp.Variable(q.size)
         cons = [g @ x <= h, a @ x == b, x >= lb]
         fin = np.isfinite(ub)

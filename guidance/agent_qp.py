@@ -15,11 +15,17 @@ penalty is an *exact* L1 penalty: when the hard problem is feasible and ``rho`` 
 multipliers, the slacks are zero at the optimum, so nothing is lost by always solving the soft
 problem; the tiny quadratic ``eps`` keeps the Hessian positive definite for DAQP.
 
-**Norm bounds.** The faces of inscribed polytopes (:func:`inner_ball_polytope`) are cutting planes
-of the norm balls: where a solution exceeds a bound in the true 2-norm, the faces it violates are
-written and the QP solved again, until the solution meets every bound in the true norm. A point
+**Norm bounds.** The faces of inscribed polytopes
+(:func:`guidance.agent_problem.inner_ball_polytope`) are cutting planes of the norm balls: where a
+solution exceeds a bound in the true 2-norm, the faces it violates are written and the QP solved
+again, until the solution meets every bound in the true norm. A point
 outside the ball violates a face of the inscribed polytope, so this ends; the final plan is never
-more conservative than the full polytope. The room rows are written lazily the same way.
+more conservative than the full polytope. The room rows are written lazily the same way, and a
+re-plan starts from the rows its previous plan wrote.
+
+**Warm starts.** Every QP after the first of an agent's SCP starts DAQP from the previous QP's
+multipliers (rows and bounds matched by id; the new ones start inactive), and from its point: the
+answer is the same (the QP is strictly convex), reached in fewer active-set iterations.
 
 **Avoidance rows.** Against another agent (metric of :mod:`guidance.separation`: offsets scaled by
 ``(1, 1, R/Rz)``) or a bar (offsets scaled by ``(1, 1, 0)``: horizontal distance to the axis), on
@@ -46,7 +52,6 @@ predicted one, and accepted steps decrease it monotonically.
 from __future__ import annotations
 
 import logging
-import math
 import warnings
 from dataclasses import dataclass
 from typing import Any
@@ -54,143 +59,18 @@ from typing import Any
 import numpy as np
 import qpsolvers
 
-from guidance.dynamics import Prediction
+from guidance.agent_problem import AgentProblem, Obstacles, true_violation
 from guidance.scp_types import ScpSettings
 from guidance.separation import norm3
 
-__all__ = ["inner_ball_polytope", "AgentProblem", "Obstacles", "AgentPlan", "solve_agent",
-           "solve_qp", "QpSolution"]
+__all__ = ["AgentPlan", "solve_agent", "solve_qp", "QpSolution"]
 
 log = logging.getLogger(__name__)
 
 _TOL = 1e-6  # m: tolerance of the solution checks
 _NORM_RTOL = 1e-7  # relative tolerance of the true-norm checks
-_SLACK_EPS = 1.0  # quadratic weight on the slacks, 1/m^2 (positive-definite Hessian)
 _BIG = np.inf  # no upper bound on a slack
 _STALL = 1e-2  # SCP stops when the predicted decrease is below this fraction of the merit
-
-
-def inner_ball_polytope(faces: int, rings: int) -> tuple[np.ndarray, np.ndarray]:
-    """Polytope ``{x : normals @ x <= offsets}`` inscribed in the unit ball (every point of it
-    has ``||x|| <= 1``), with ``faces * rings`` faces. Returns unit normals (F, 3) and offsets (F,).
-
-    In the plane (rho, z), with ``rho`` the gauge of the regular ``faces``-gon, a polygon with its
-    ``rings + 1`` vertices on the ellipse ``(rho/cos(pi/faces))^2 + z^2 = 1`` (pole to pole); each of
-    its edges gives ``faces`` faces, one per azimuth. The horizontal polygon touches the circle at
-    its corners (loss ``cos(pi/faces)`` at worst); straight up or down there is none.
-    """
-    if faces < 3 or rings < 2:
-        raise ValueError("need at least 3 faces per ring and 2 rings")
-    c = math.cos(math.pi / faces)
-    psi = -math.pi / 2 + np.arange(rings + 1) * math.pi / rings
-    verts = np.stack([c * np.cos(psi), np.sin(psi)], axis=1)
-    verts[0], verts[-1] = (0.0, -1.0), (0.0, 1.0)
-    edge = verts[1:] - verts[:-1]
-    nrm2 = np.stack([edge[:, 1], -edge[:, 0]], axis=1)
-    nrm2 /= np.linalg.norm(nrm2, axis=1, keepdims=True)
-    off2 = np.einsum("ij,ij->i", nrm2, verts[:-1])
-    phi = 2.0 * math.pi * np.arange(faces) / faces
-    az = np.stack([np.cos(phi), np.sin(phi)], axis=1)
-    normals = np.concatenate([np.concatenate([a * az, np.full((faces, 1), b)], axis=1)
-                              for a, b in nrm2])
-    offsets = np.repeat(off2, faces)
-    scale = np.linalg.norm(normals, axis=1)
-    return normals / scale[:, None], offsets / scale
-
-
-class AgentProblem:
-    """The parts of Problem 2 that depend only on the time grid ``dts`` (T,) s, built once and
-    shared by every agent: condensed prediction, polytope rows, room and terminal rows, inflation.
-    ``zscale`` is ``R / Rz`` of the separation metric."""
-
-    def __init__(self, dts: np.ndarray, settings: ScpSettings) -> None:
-        s = self.settings = settings
-        self.pred = pred = Prediction.build(dts, s.subsamples)
-        t_count = self.T = pred.steps
-        self.S = t_count * s.subsamples
-        self.n_u = n_u = 3 * t_count
-        self.zscale = s.rcol / s.rz
-        nrm, off = inner_ball_polytope(s.faces, s.rings)
-        self.nrm, self.nrm_t, self.face_off = nrm, np.ascontiguousarray(nrm.T), off
-        f_count = nrm.shape[0]
-        g_acc = np.zeros((t_count, f_count, t_count, 3))
-        idx = np.arange(t_count)
-        g_acc[idx, :, idx, :] = nrm[None]
-        gv = pred.gv[1:t_count]  # velocity rows for k = 1..T-1 (v_T = 0 is an equality)
-        g_vel = gv[:, None, :, None] * nrm[None, :, None, :]
-        eye3 = np.eye(3)
-        self.g_pos = (pred.gp[1:, None, :, None] * eye3[None, :, None, :]).reshape(3 * t_count,
-                                                                                  n_u)
-        # The rows written lazily, one bank: room above, room below, input faces, velocity faces.
-        self.bank = np.vstack([self.g_pos, -self.g_pos, g_acc.reshape(-1, n_u),
-                               g_vel.reshape(-1, n_u)])
-        self.bank_room = np.zeros(self.bank.shape[0])
-        self.bank_room[:6 * t_count] = -1.0  # the room slack's column on the room rows
-        self.h_acc = np.tile(off * s.umax, t_count)
-        self.h_vel = np.tile(off * s.vmax, t_count - 1)
-        self.g_end = np.vstack([self.g_pos[-3:], -self.g_pos[-3:]])
-        self.a_eq = (pred.gv[t_count][None, :, None] * eye3[:, None, :]).reshape(3, n_u)
-        self.gv_inner = np.ascontiguousarray(gv)
-        self.knot_t = pred.times[1:, None]
-        h_sub = pred.dts / s.subsamples
-        self.seg_step = np.repeat(np.arange(t_count), s.subsamples)
-        a_agents = 2.0 * s.umax * max(1.0, self.zscale)
-        self.infl_agent = (a_agents * h_sub**2 / 8.0)[self.seg_step]  # (S,) m
-        self.infl_bar = (s.umax * h_sub**2 / 8.0)[self.seg_step]
-        widest = np.maximum(np.append(pred.dts, 0.0), np.insert(pred.dts, 0, 0.0))[1:]
-        shrink = np.repeat(s.umax * widest**2 / 8.0, 3)
-        self.room_lo = np.tile(np.asarray(s.room_lo, float), t_count) + shrink
-        self.room_hi = np.tile(np.asarray(s.room_hi, float), t_count) - shrink
-        self.cost_u = np.repeat(pred.dts, 3)  # J = sum cost_u * U^2
-        # Variables [U, tau, room, sigma_k...]: the Hessian diagonal and the linear cost, sliced.
-        self.p_diag = np.concatenate([2.0 * self.cost_u, np.full(t_count + 2, 2.0 * _SLACK_EPS)])
-        self.q = np.concatenate([np.zeros(n_u), np.full(2, s.slack_penalty),
-                                 np.full(t_count, 10.0 * s.slack_penalty)])
-        self.seg_gp = np.stack([pred.sub_gp[:, :-1], pred.sub_gp[:, 1:]], axis=2).reshape(
-            self.S, 2, t_count)
-        self.seg_t = np.stack([pred.sub_t[:, :-1], pred.sub_t[:, 1:]], axis=2).reshape(self.S, 2)
-        self.seg_flat = np.ascontiguousarray(self.seg_gp.reshape(2 * self.S, t_count))
-        self.seg_t_flat = self.seg_t.reshape(-1, 1).copy()
-        self.skip = np.zeros((self.S, 2), dtype=bool)
-        self.skip[0, 0] = True  # the start itself is given
-
-    def knots(self, x0: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Knot positions and velocities (T+1, 3)."""
-        return self.pred.knots(x0, u)
-
-    def points(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """Positions at the two ends of every segment (S, 2, 3)."""
-        x0 = np.asarray(x0, dtype=float)
-        flat = x0[:3] + self.seg_t_flat * x0[3:] + self.seg_flat @ np.asarray(u, dtype=float)
-        return flat.reshape(self.S, 2, 3)
-
-    def energy(self, u: np.ndarray) -> float:
-        """``sum_k dt_k ||u_k||^2`` (m^2/s^3)."""
-        return float(np.dot(self.cost_u, np.asarray(u).reshape(-1) ** 2))
-
-
-@dataclass(frozen=True)
-class Obstacles:
-    """What one agent must avoid, on its problem's grid: check points ``pts`` (M, S, 2, 3) of the
-    others (a bar: its axis at z = 0), required scaled distance ``radius`` (M, S) m (inflated; 0
-    where nothing is required, e.g. past the horizon), offset ``scale`` (M, 3) (an agent:
-    ``(1, 1, R/Rz)``, a bar: ``(1, 1, 0)``: only the vertical axis is scaled) and ``label`` (M,)
-    (agent index, or ``-1 - bar``)."""
-
-    pts: np.ndarray
-    radius: np.ndarray
-    scale: np.ndarray
-    label: np.ndarray
-
-    def __post_init__(self) -> None:
-        if (self.scale[:, :2] != 1.0).any():
-            raise ValueError("Obstacles.scale: the horizontal scale must be 1 (only z is scaled)")
-
-    def offsets(self, own: np.ndarray) -> np.ndarray:
-        """Scaled offsets (M, S, 2, 3) from the others to ``own`` check points (S, 2, 3)."""
-        d = own[None] - self.pts
-        d[..., 2] *= self.scale[:, 2, None, None]
-        return d
 
 
 @dataclass(frozen=True)
@@ -206,6 +86,7 @@ class QpSolution:
     model: float
     rows: np.ndarray
     solves: int
+    duals: "_Duals | None" = None
 
 
 @dataclass(frozen=True)
@@ -244,12 +125,16 @@ def _normals(d_nom: np.ndarray) -> np.ndarray:
 
 
 def _qp(s: ScpSettings, p_diag: np.ndarray, q: np.ndarray, g: np.ndarray, h: np.ndarray,
-        a: np.ndarray, b: np.ndarray, lb: np.ndarray, ub: np.ndarray,
-        init: np.ndarray | None) -> np.ndarray | None:
-    """One QP through qpsolvers; None when the back end finds no point (or raises)."""
+        a: np.ndarray, b: np.ndarray, lb: np.ndarray, ub: np.ndarray, init: np.ndarray | None,
+        dual: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None] | None:
+    """One QP through qpsolvers: the point and, from DAQP, its multipliers (bounds, rows,
+    equalities; ``dual`` is such a vector to start from); None when the back end finds no point
+    (or raises)."""
     opts: dict[str, Any] = {}
     p_mat: Any = np.diag(p_diag)
-    if s.solver == "osqp":
+    if s.solver == "daqp" and dual is not None:
+        opts = dict(dual_start=dual)  # forwarded to DAQP: its starting active set
+    elif s.solver == "osqp":
         import scipy.sparse as sp  # OSQP takes sparse matrices
 
         opts = dict(eps_abs=1e-8, eps_rel=1e-8, max_iter=200000, polishing=True,
@@ -267,19 +152,23 @@ def _qp(s: ScpSettings, p_diag: np.ndarray, q: np.ndarray, g: np.ndarray, h: np.
         return None
     if not sol.found or sol.x is None or not np.isfinite(sol.x).all():
         return None
-    return np.asarray(sol.x, dtype=float)
+    lam = None
+    if s.solver == "daqp" and sol.z is not None and sol.z_box is not None and sol.y is not None:
+        lam = np.concatenate([sol.z_box, sol.z, sol.y])
+    return np.asarray(sol.x, dtype=float), lam
 
 
 def solve_qp(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
              obst: Obstacles | None, nominal: np.ndarray | None,
              trust: tuple[np.ndarray, float] | None = None,
              rows: np.ndarray | None = None,
-             init: np.ndarray | None = None) -> QpSolution | None:
+             init: np.ndarray | None = None, duals: "_Duals | None" = None) -> QpSolution | None:
     """The QP of the module docstring for one agent from state ``x0`` (6,) into the box
     ``lo``..``hi`` (3,), linearised about ``nominal`` check points (S, 2, 3), with the trust region
     ``(Ubar (T, 3), Delta m/s^2)``. ``rows`` (bool over ``prob.bank``) seeds the lazily written
-    rows. Returns None when the back end gives no point, or a point that violates its own rows (a
-    solution is checked, never trusted)."""
+    rows; ``duals`` (an earlier answer's, same obstacles) warm-starts the back end. Returns None
+    when the back end gives no point, or a point that violates its own rows (a solution is
+    checked, never trusted)."""
     s = prob.settings
     t_count, n_u = prob.T, prob.n_u
     p0, v0 = x0[:3], x0[3:]
@@ -321,7 +210,7 @@ def solve_qp(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
     av, fresh = None, sel is not None
     for solves in range(1, 17):
         if fresh:  # the avoidance rows change only when rows are added to ``sel``
-            av, fresh = _avoid_rows(prob, w, rhs_all, sel), False
+            av, fresh = _avoid_rows(prob, w, rhs_all, sel, obst.label), False
         n_var = n_u + 2 + (0 if av is None else av.steps.size)
         lazy = prob.bank[on]
         n_lazy = lazy.shape[0]
@@ -341,10 +230,18 @@ def solve_qp(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
         a_eq[:, :n_u] = prob.a_eq
         b_eq = -v0
         lb_v, ub_v = lb[:n_var], ub[:n_var]
-        x = _qp(s, prob.p_diag[:n_var], prob.q[:n_var], g, h, a_eq, b_eq, lb_v, ub_v,
-                None if x_init is None else x_init[:n_var])
-        if x is None or not _own_rows_hold(x, g, h, a_eq, b_eq, lb_v, ub_v):
+        rid = np.concatenate([np.arange(6), 6 + np.flatnonzero(on)]
+                             + ([] if av is None else [6 + on.size + av.ids]))
+        vid = np.arange(n_var) if av is None else np.concatenate([np.arange(n_u + 2),
+                                                                  n_u + 2 + av.steps])
+        out = _qp(s, prob.p_diag[:n_var], prob.q[:n_var], g, h, a_eq, b_eq, lb_v, ub_v,
+                  None if x_init is None else x_init[:n_var],
+                  None if duals is None else duals.start(rid, vid))
+        if out is None or not _own_rows_hold(out[0], g, h, a_eq, b_eq, lb_v, ub_v):
             return None
+        x = out[0]
+        if out[1] is not None:
+            duals = _Duals.of(rid, out[1], vid)
         u = x[:n_u].reshape(t_count, 3)
         tau, room = float(x[n_u]), float(x[n_u + 1])
         new = _lazy_violations(prob, base + prob.g_pos @ x[:n_u], u,
@@ -364,23 +261,60 @@ def solve_qp(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
             model = (prob.energy(u) + 10.0 * s.slack_penalty * float(sigma.sum())
                      + s.slack_penalty * (max(tau, 0.0) + max(room, 0.0)))
             return QpSolution(u, sigma, tau if tau > _TOL else 0.0, room if room > _TOL else 0.0,
-                              model, on, solves)
+                              model, on, solves, duals)
     return None
+
+
+@dataclass(frozen=True)
+class _Duals:
+    """DAQP's multipliers of one QP, by row id ``rid`` (terminal 0-5, then ``6 + bank row``, then
+    the avoidance rows' ids) and variable id ``vid`` (``U``, tau, room, then ``3T + 2 + step``),
+    and of the equalities: what the next QP on the same obstacles starts from."""
+
+    rid: np.ndarray
+    rlam: np.ndarray
+    vid: np.ndarray
+    vlam: np.ndarray
+    ylam: np.ndarray
+
+    @classmethod
+    def of(cls, rid: np.ndarray, lam: np.ndarray, vid: np.ndarray) -> "_Duals":
+        """From DAQP's multipliers ``lam`` (bounds, rows, equalities) of a QP with rows ``rid``
+        and variables ``vid`` (kept sorted by id)."""
+        order = np.argsort(rid, kind="stable")
+        n_var = vid.size
+        return cls(rid[order], lam[n_var:n_var + rid.size][order], vid, lam[:n_var], lam[-3:])
+
+    def start(self, rid: np.ndarray, vid: np.ndarray) -> np.ndarray:
+        """DAQP's ``dual_start`` for a QP with rows ``rid`` and variables ``vid``: the
+        multipliers of the rows and bounds this one had, zero for the new ones."""
+        return np.concatenate([_carry(self.vid, self.vlam, vid), _carry(self.rid, self.rlam, rid),
+                               self.ylam])
+
+
+def _carry(ids: np.ndarray, lam: np.ndarray, new: np.ndarray) -> np.ndarray:
+    """``lam`` (on sorted ``ids``) at the ids ``new``; zero where absent."""
+    if ids.size == 0:
+        return np.zeros(new.size)
+    pos = np.minimum(np.searchsorted(ids, new), ids.size - 1)
+    return np.where(ids[pos] == new, lam[pos], 0.0)
 
 
 @dataclass(frozen=True)
 class _AvoidRows:
     """Avoidance rows of a QP: input part ``g_u`` (P, 3T), right-hand sides ``h`` (P,) m, the
-    slack column of each row ``col`` (P,), and the step of each slack column ``steps``."""
+    slack column of each row ``col`` (P,), the step of each slack column ``steps``, and the id of
+    each row ``ids`` (``2 (key S + k) + end``, ``key`` from the obstacle's label)."""
 
     g_u: np.ndarray
     h: np.ndarray
     col: np.ndarray
     steps: np.ndarray
+    ids: np.ndarray
 
 
-def _avoid_rows(prob: AgentProblem, w: np.ndarray, rhs_all: np.ndarray, sel: np.ndarray
-                ) -> _AvoidRows | None:
+def _avoid_rows(prob: AgentProblem, w: np.ndarray, rhs_all: np.ndarray, sel: np.ndarray,
+                labels: np.ndarray) -> _AvoidRows | None:
     """The avoidance rows of the segments ``sel`` (M, S), both ends of each (the start point,
     given, has none); None when no segment is selected."""
     mi, ki = np.nonzero(sel)
@@ -397,10 +331,14 @@ def _avoid_rows(prob: AgentProblem, w: np.ndarray, rhs_all: np.ndarray, sel: np.
     g_u = g_u.reshape(-1, prob.n_u)
     h_av = rhs_all[mi, ki].reshape(-1)
     col = np.repeat((np.cumsum(has) - 1)[prob.seg_step[ki]], 2)
+    lab = labels[mi]
+    key = np.where(lab >= 0, 2 * lab, -2 * lab - 1)  # agents even, bars odd: stable across calls
+    ids = np.repeat(2 * (key * prob.S + ki), 2)
+    ids[1::2] += 1
     if ki.min() == 0:
         keep = ~prob.skip[ki].reshape(-1)
-        g_u, h_av, col = g_u[keep], h_av[keep], col[keep]
-    return _AvoidRows(g_u, h_av, col, steps)
+        g_u, h_av, col, ids = g_u[keep], h_av[keep], col[keep], ids[keep]
+    return _AvoidRows(g_u, h_av, col, steps, ids)
 
 
 def _lazy_violations(prob: AgentProblem, pos: np.ndarray, u: np.ndarray, vel: np.ndarray,
@@ -441,18 +379,6 @@ def _uncertified(obst: Obstacles, w_t: np.ndarray, rhs: np.ndarray, prob: AgentP
     return short.any(axis=1).T & (obst.radius > 0.0)
 
 
-def true_violation(prob: AgentProblem, own: np.ndarray, obst: Obstacles | None) -> np.ndarray:
-    """Per step (T,): the largest shortfall (m) of the scaled distance at the check points of
-    ``own`` (S, 2, 3) below the inflated radius (the start point excluded)."""
-    out = np.zeros(prob.T)
-    if obst is None or obst.pts.shape[0] == 0:
-        return out
-    dist = norm3(obst.offsets(own))  # (M, S, 2)
-    dist[:, prob.skip] = np.inf
-    short = np.maximum(obst.radius - dist.min(axis=2), 0.0).max(axis=0)  # (S,)
-    return short.reshape(prob.T, -1).max(axis=1)  # the segments of a step are consecutive
-
-
 def solve_agent(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
                 obst: Obstacles | None = None, nominal: np.ndarray | None = None,
                 u_init: np.ndarray | None = None, rows: np.ndarray | None = None) -> AgentPlan:
@@ -489,7 +415,8 @@ def solve_agent(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarr
     delta = s.trust_radius * s.umax
     true_here = merit(pts, best.u, best.tau, best.room) if not converged else 0.0
     while not converged and iters < s.max_iters:
-        trial = solve_qp(prob, x0, lo, hi, obst, pts, (best.u, delta), best.rows, best.u)
+        trial = solve_qp(prob, x0, lo, hi, obst, pts, (best.u, delta), best.rows, best.u,
+                         best.duals)
         iters += 1
         if trial is None:
             solves += 1

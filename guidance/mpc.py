@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from guidance.agent_qp import AgentProblem
+from guidance.agent_problem import AgentProblem
 from guidance.scp import avoid_mask
 from guidance.scp_types import (
     InfeasibilityEvent,

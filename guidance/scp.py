@@ -3,6 +3,8 @@
 The planner is split by concern:
 
 - :mod:`guidance.scp_types`: settings, targets, events, results;
+- :mod:`guidance.agent_problem`: what one agent's QPs share on a time grid (prediction, lazily
+  written rows, inflation) and what it avoids;
 - :mod:`guidance.agent_qp`: one agent's Problem 2 as one always-feasible condensed QP (exact L1
   penalty on slack, trust region with accept/reject, lazily written norm rows, avoidance
   half-spaces in the separation metric with the radius inflated for the continuous trajectory);
@@ -21,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from guidance.agent_qp import AgentProblem, inner_ball_polytope
+from guidance.agent_problem import AgentProblem, inner_ball_polytope
 from guidance.scp_types import (
     InfeasibilityEvent,
     ScpResult,

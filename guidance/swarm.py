@@ -40,7 +40,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from guidance.agent_qp import AgentPlan, AgentProblem, Obstacles, solve_agent
+from guidance.agent_problem import AgentProblem, Obstacles
+from guidance.agent_qp import AgentPlan, solve_agent
 from guidance.certificate import certify, certify_bars
 from guidance.scp_types import InfeasibilityEvent
 from guidance.separation import norm3

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from drones.config import ConfigError, from_table
-from guidance.agent_qp import AgentProblem, Obstacles, solve_agent
+from guidance.agent_problem import AgentProblem, Obstacles
+from guidance.agent_qp import solve_agent
 from guidance.certificate import certify, min_separation
 from guidance.scp import ScpSettings, Target, inner_ball_polytope, plan
 from guidance.separation import scaled_separation
