@@ -183,14 +183,17 @@ def solve_qp(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
                              (prob.h_vel.reshape(t_count - 1, -1) - prob.nrm @ v0).reshape(-1)])
     on = np.zeros(prob.bank.shape[0], bool) if rows is None else rows.copy()
     sel, w, w_t, rhs_all = None, np.zeros(0), np.zeros(0), np.zeros(0)
+    keys = need = np.zeros(0, int)
     if obst is not None and obst.pts.shape[0]:
+        keys = np.where(obst.label >= 0, 2 * obst.label, -2 * obst.label - 1)  # agents even
+        need = obst.radius > 0.0
         nom = prob.points(x0, np.zeros((t_count, 3))) if nominal is None else nominal
         d_nom = obst.offsets(nom)
         w = _normals(d_nom)
         w[..., 2] *= obst.scale[:, 2, None]  # (M, S, 3): row direction in world offsets
         sq = d_nom * d_nom
         near2 = (sq[..., 0] + sq[..., 1] + sq[..., 2]).min(axis=2)
-        sel = (near2 < (obst.radius + s.avoid_margin) ** 2) & (obst.radius > 0.0)
+        sel = (near2 < (obst.radius + s.avoid_margin) ** 2) & need
         const = p0 + prob.seg_t[..., None] * v0  # (S, 2, 3) free motion of the check points
         # w . (p_own - p_other) >= R  ->  -w . (seg_gp U) <= w . (const - p_other) - R
         w_t = np.ascontiguousarray(w.transpose(1, 2, 0))  # (S, 3, M): batched products over S
@@ -210,7 +213,7 @@ def solve_qp(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
     av, fresh = None, sel is not None
     for solves in range(1, 17):
         if fresh:  # the avoidance rows change only when rows are added to ``sel``
-            av, fresh = _avoid_rows(prob, w, rhs_all, sel, obst.label), False
+            av, fresh = _avoid_rows(prob, w, rhs_all, sel, keys), False
         n_var = n_u + 2 + (0 if av is None else av.steps.size)
         lazy = prob.bank[on]
         n_lazy = lazy.shape[0]
@@ -249,7 +252,7 @@ def solve_qp(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
         added = bool(new.any())
         on |= new
         if sel is not None:
-            missed = _uncertified(obst, w_t, rhs_all, prob, u) & ~sel
+            missed = _uncertified(w_t, rhs_all, prob, u) & need & ~sel
             if missed.any():
                 sel |= missed
                 added = fresh = True
@@ -314,9 +317,10 @@ class _AvoidRows:
 
 
 def _avoid_rows(prob: AgentProblem, w: np.ndarray, rhs_all: np.ndarray, sel: np.ndarray,
-                labels: np.ndarray) -> _AvoidRows | None:
+                keys: np.ndarray) -> _AvoidRows | None:
     """The avoidance rows of the segments ``sel`` (M, S), both ends of each (the start point,
-    given, has none); None when no segment is selected."""
+    given, has none), the obstacles named by ``keys`` (M,) in the row ids; None when no segment
+    is selected."""
     mi, ki = np.nonzero(sel)
     if mi.size == 0:
         return None
@@ -331,9 +335,7 @@ def _avoid_rows(prob: AgentProblem, w: np.ndarray, rhs_all: np.ndarray, sel: np.
     g_u = g_u.reshape(-1, prob.n_u)
     h_av = rhs_all[mi, ki].reshape(-1)
     col = np.repeat((np.cumsum(has) - 1)[prob.seg_step[ki]], 2)
-    lab = labels[mi]
-    key = np.where(lab >= 0, 2 * lab, -2 * lab - 1)  # agents even, bars odd: stable across calls
-    ids = np.repeat(2 * (key * prob.S + ki), 2)
+    ids = np.repeat(2 * (keys[mi] * prob.S + ki), 2)
     ids[1::2] += 1
     if ki.min() == 0:
         keep = ~prob.skip[ki].reshape(-1)
@@ -353,7 +355,7 @@ def _lazy_violations(prob: AgentProblem, pos: np.ndarray, u: np.ndarray, vel: np
     f_count = prob.face_off.size
     start = 2 * n3
     for x, bound in ((u, prob.settings.umax), (vel, prob.settings.vmax)):
-        over = np.flatnonzero(norm3(x) > bound * (1 + _NORM_RTOL))
+        over = np.flatnonzero((x * x).sum(axis=1) > (bound * (1 + _NORM_RTOL)) ** 2)
         if over.size:
             block = out[start:start + x.shape[0] * f_count].reshape(x.shape[0], f_count)
             block[over] = x[over] @ prob.nrm_t > prob.face_off * bound
@@ -369,14 +371,14 @@ def _own_rows_hold(x: np.ndarray, g: np.ndarray, h: np.ndarray, a: np.ndarray, b
                 and (x >= lb - 1e-6).all() and (x <= ub + 1e-6).all())
 
 
-def _uncertified(obst: Obstacles, w_t: np.ndarray, rhs: np.ndarray, prob: AgentProblem,
+def _uncertified(w_t: np.ndarray, rhs: np.ndarray, prob: AgentProblem,
                  u: np.ndarray) -> np.ndarray:
     """(M, S) segments whose row (directions ``w_t`` (S, 3, M), right-hand sides ``rhs``
     (M, S, 2)) the inputs ``u`` violate: the rows to add."""
     own = (prob.seg_flat @ u).reshape(prob.S, 2, 3)  # input part of the own check points
     short = -np.matmul(own, w_t) - rhs.transpose(1, 2, 0) > _TOL  # (S, 2, M)
     short[prob.skip] = False
-    return short.any(axis=1).T & (obst.radius > 0.0)
+    return (short[:, 0] | short[:, 1]).T
 
 
 def solve_agent(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
