@@ -203,6 +203,32 @@ def test_agent_qp_keeps_rcol_between_coarse_samples():
         assert np.linalg.norm(p[:, 0] - p[:, 1], axis=1).min() >= s.rcol
 
 
+def test_an_agent_at_rest_and_clear_stays_without_a_qp_and_dodges_when_crossed():
+    # Zero inputs cost nothing and violate nothing: the optimum, returned without a QP. An agent
+    # flying straight through the spot makes it solve, and its plan keeps Rcol on the continuous
+    # trajectory (exact minimum); a horizontal scale other than 1 is refused.
+    s = ScpSettings(umax=2.0, vmax=2.0, rcol=0.25, dt=0.5, steps=12,
+                    room_lo=(-5, -5, 0), room_hi=(5, 5, 3))
+    prob = AgentProblem(np.full(s.steps, s.dt), s)
+    p0 = np.array([0.0, 0.0, 1.0])
+    x0 = np.r_[p0, 0.0, 0.0, 0.0]
+    radius = (s.rcol + prob.infl_agent)[None]
+    held = Obstacles(np.broadcast_to([0.6, 0.0, 1.0], (1, prob.S, 2, 3)).copy(), radius,
+                     np.array([[1.0, 1.0, 1.0]]), np.array([0]))
+    out = solve_agent(prob, x0, p0 - 0.05, p0 + 0.05, held)
+    assert out.solves == 0 and out.converged and not out.u.any()
+    crossing = Trajectory.from_inputs(0.0, prob.pred.dts, np.array([-3.0, 0.05, 1.0, 1.0, 0, 0]),
+                                      np.zeros((s.steps, 3)))
+    pts = crossing.sample(prob.seg_t.reshape(-1))[0].reshape(prob.S, 2, 3)
+    out = solve_agent(prob, x0, p0 - 0.05, p0 + 0.05,
+                      Obstacles(pts[None], radius, np.array([[1.0, 1.0, 1.0]]), np.array([0])))
+    assert out.solves > 0 and out.sigma == 0.0
+    own = Trajectory.from_inputs(0.0, prob.pred.dts, x0, out.u)
+    assert min_separation(own, crossing, s.rcol, t_from=0.0)[1] >= s.rcol
+    with pytest.raises(ValueError, match="horizontal scale"):
+        Obstacles(pts[None], radius, np.array([[2.0, 1.0, 1.0]]), np.array([0]))
+
+
 def test_an_agent_without_solution_brakes_and_the_others_plan_around_it():
     # Agent 1 is measured at 3 m/s with vmax 1 m/s: no plan exists; it brakes at umax and stops
     # 2.25 m on, where agent 0 (higher priority, which the paper's order never asks to avoid it)
