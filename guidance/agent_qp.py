@@ -183,9 +183,8 @@ def solve_qp(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
                              (prob.h_vel.reshape(t_count - 1, -1) - prob.nrm @ v0).reshape(-1)])
     on = np.zeros(prob.bank.shape[0], bool) if rows is None else rows.copy()
     sel, w, w_t, rhs_all = None, np.zeros(0), np.zeros(0), np.zeros(0)
-    keys = need = np.zeros(0, int)
+    need = np.zeros(0, bool)
     if obst is not None and obst.pts.shape[0]:
-        keys = np.where(obst.label >= 0, 2 * obst.label, -2 * obst.label - 1)  # agents even
         need = obst.radius > 0.0
         nom = prob.points(x0, np.zeros((t_count, 3))) if nominal is None else nominal
         d_nom = obst.offsets(nom)
@@ -213,7 +212,7 @@ def solve_qp(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
     av, fresh = None, sel is not None
     for solves in range(1, 17):
         if fresh:  # the avoidance rows change only when rows are added to ``sel``
-            av, fresh = _avoid_rows(prob, w, rhs_all, sel, keys), False
+            av, fresh = _avoid_rows(prob, w, rhs_all, sel), False
         n_var = n_u + 2 + (0 if av is None else av.steps.size)
         lazy = prob.bank[on]
         n_lazy = lazy.shape[0]
@@ -271,8 +270,9 @@ def solve_qp(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
 @dataclass(frozen=True)
 class _Duals:
     """DAQP's multipliers of one QP, by row id ``rid`` (terminal 0-5, then ``6 + bank row``, then
-    the avoidance rows' ids) and variable id ``vid`` (``U``, tau, room, then ``3T + 2 + step``),
-    and of the equalities: what the next QP on the same obstacles starts from."""
+    ``6 + bank size +`` the avoidance rows' ids) and variable id ``vid`` (``U``, tau, room, then
+    ``3T + 2 + step``), and of the equalities: what the next QP on the same obstacles starts
+    from."""
 
     rid: np.ndarray
     rlam: np.ndarray
@@ -283,10 +283,9 @@ class _Duals:
     @classmethod
     def of(cls, rid: np.ndarray, lam: np.ndarray, vid: np.ndarray) -> "_Duals":
         """From DAQP's multipliers ``lam`` (bounds, rows, equalities) of a QP with rows ``rid``
-        and variables ``vid`` (kept sorted by id)."""
-        order = np.argsort(rid, kind="stable")
+        and variables ``vid`` (both increasing)."""
         n_var = vid.size
-        return cls(rid[order], lam[n_var:n_var + rid.size][order], vid, lam[:n_var], lam[-3:])
+        return cls(rid, lam[n_var:n_var + rid.size], vid, lam[:n_var], lam[-3:])
 
     def start(self, rid: np.ndarray, vid: np.ndarray) -> np.ndarray:
         """DAQP's ``dual_start`` for a QP with rows ``rid`` and variables ``vid``: the
@@ -307,7 +306,7 @@ def _carry(ids: np.ndarray, lam: np.ndarray, new: np.ndarray) -> np.ndarray:
 class _AvoidRows:
     """Avoidance rows of a QP: input part ``g_u`` (P, 3T), right-hand sides ``h`` (P,) m, the
     slack column of each row ``col`` (P,), the step of each slack column ``steps``, and the id of
-    each row ``ids`` (``2 (key S + k) + end``, ``key`` from the obstacle's label)."""
+    each row ``ids`` (``2 (m S + k) + end``: increasing, and the same for one ``Obstacles``)."""
 
     g_u: np.ndarray
     h: np.ndarray
@@ -316,11 +315,10 @@ class _AvoidRows:
     ids: np.ndarray
 
 
-def _avoid_rows(prob: AgentProblem, w: np.ndarray, rhs_all: np.ndarray, sel: np.ndarray,
-                keys: np.ndarray) -> _AvoidRows | None:
+def _avoid_rows(prob: AgentProblem, w: np.ndarray, rhs_all: np.ndarray, sel: np.ndarray
+                ) -> _AvoidRows | None:
     """The avoidance rows of the segments ``sel`` (M, S), both ends of each (the start point,
-    given, has none), the obstacles named by ``keys`` (M,) in the row ids; None when no segment
-    is selected."""
+    given, has none); None when no segment is selected."""
     mi, ki = np.nonzero(sel)
     if mi.size == 0:
         return None
@@ -335,7 +333,7 @@ def _avoid_rows(prob: AgentProblem, w: np.ndarray, rhs_all: np.ndarray, sel: np.
     g_u = g_u.reshape(-1, prob.n_u)
     h_av = rhs_all[mi, ki].reshape(-1)
     col = np.repeat((np.cumsum(has) - 1)[prob.seg_step[ki]], 2)
-    ids = np.repeat(2 * (keys[mi] * prob.S + ki), 2)
+    ids = np.repeat(2 * (mi * prob.S + ki), 2)
     ids[1::2] += 1
     if ki.min() == 0:
         keep = ~prob.skip[ki].reshape(-1)
