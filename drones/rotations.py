@@ -20,27 +20,39 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
+def _quadratic_form() -> np.ndarray:
+    """(16, 9): the rotation matrix (row-major) of a unit quaternion q (xyzw) is
+    ``(q q^T).ravel() @ _QQ``, each entry a quadratic form in q (one matrix product, not
+    twenty small array operations)."""
+    x, y, z, w = range(4)
+    terms = {  # entry of R: [(coefficient, i, j)] for q_i q_j
+        (0, 0): [(1, w, w), (1, x, x), (-1, y, y), (-1, z, z)],
+        (0, 1): [(2, x, y), (-2, w, z)], (0, 2): [(2, x, z), (2, w, y)],
+        (1, 0): [(2, x, y), (2, w, z)],
+        (1, 1): [(1, w, w), (-1, x, x), (1, y, y), (-1, z, z)],
+        (1, 2): [(2, y, z), (-2, w, x)], (2, 0): [(2, x, z), (-2, w, y)],
+        (2, 1): [(2, y, z), (2, w, x)],
+        (2, 2): [(1, w, w), (-1, x, x), (-1, y, y), (1, z, z)],
+    }
+    m = np.zeros((16, 9))
+    for (r, c), ts in terms.items():
+        for k, i, j in ts:
+            m[4 * i + j, 3 * r + c] += k
+    return m
+
+
+_QQ = _quadratic_form()
+
+
 def quat_to_matrix(q: np.ndarray, normalise: bool = True) -> np.ndarray:
     """Rotation matrices (N, 3, 3) of quaternions ``q`` (N, 4) xyzw (normalised here unless
     ``normalise`` is False, for quaternions known to be unit, e.g. from PyBullet)."""
-    if normalise:
-        q = q / np.sqrt((q * q).sum(axis=1))[:, None]
-    v = q[:, :3]
-    w = q[:, 3]
-    # R = (w^2 - |v|^2) I + 2 v v^T + 2 w [v]x
-    r = 2.0 * (v[:, :, None] * v[:, None, :])
-    d = w * w - (v * v).sum(axis=1)
-    r[:, 0, 0] += d
-    r[:, 1, 1] += d
-    r[:, 2, 2] += d
-    wv = 2.0 * w[:, None] * v
-    r[:, 0, 1] -= wv[:, 2]
-    r[:, 1, 0] += wv[:, 2]
-    r[:, 0, 2] += wv[:, 1]
-    r[:, 2, 0] -= wv[:, 1]
-    r[:, 1, 2] -= wv[:, 0]
-    r[:, 2, 1] += wv[:, 0]
-    return r
+    n = len(q)
+    qq = (q[:, :, None] * q[:, None, :]).reshape(n, 16)
+    r = qq @ _QQ
+    if normalise:  # R of a non-unit q is |q|^2 times the rotation
+        r /= (qq[:, 0] + qq[:, 5] + qq[:, 10] + qq[:, 15])[:, None]
+    return r.reshape(n, 3, 3)
 
 
 def matrix_to_quat(r: np.ndarray) -> np.ndarray:
@@ -87,32 +99,23 @@ def hat(v: np.ndarray) -> np.ndarray:
 
 
 def exp_so3(phi: np.ndarray) -> np.ndarray:
-    """Rotation matrices (N, 3, 3) of rotation vectors ``phi`` (N, 3) rad (Rodrigues)."""
-    x, y, z = phi[:, 0], phi[:, 1], phi[:, 2]
-    t2 = x * x + y * y + z * z
+    """Rotation matrices (N, 3, 3) of rotation vectors ``phi`` (N, 3) rad, through the unit
+    quaternion (sin(t/2) phi / t, cos(t/2)), t = |phi|."""
+    n = len(phi)
+    t2 = (phi * phi).sum(axis=1)
+    q = np.empty((n, 4))
     if t2.max() < 0.01:
-        # |phi| < 0.1 rad (an IMU step): series to theta^4, truncation below 2e-10
-        a = 1.0 - t2 * (1.0 / 6.0 - t2 / 120.0)
-        b = 0.5 - t2 * (1.0 / 24.0 - t2 / 720.0)
+        # |phi| < 0.1 rad (an IMU step): series of sin(t/2)/t and cos(t/2), error below 3e-12
+        q[:, 3] = 1.0 - t2 * (0.125 - t2 * (1.0 / 384.0))
+        s = 0.5 - t2 * (1.0 / 48.0 - t2 * (1.0 / 3840.0))
     else:
-        small = t2 < 1e-12
-        th = np.where(small, 1.0, np.sqrt(t2))
-        a = np.where(small, 1.0 - t2 / 6.0, np.sin(th) / th)
-        b = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(th)) / (th * th))
-    # R = I + a K + b K^2, with K^2 = phi phi^T - |phi|^2 I
-    r = b[:, None, None] * (phi[:, :, None] * phi[:, None, :])
-    d = 1.0 - b * t2
-    r[:, 0, 0] += d
-    r[:, 1, 1] += d
-    r[:, 2, 2] += d
-    ax, ay, az = a * x, a * y, a * z
-    r[:, 0, 1] -= az
-    r[:, 1, 0] += az
-    r[:, 0, 2] += ay
-    r[:, 2, 0] -= ay
-    r[:, 1, 2] -= ax
-    r[:, 2, 1] += ax
-    return r
+        th = np.sqrt(t2)
+        small = th < 1e-6
+        half = 0.5 * th
+        q[:, 3] = np.cos(half)
+        s = np.where(small, 0.5 - t2 / 48.0, np.sin(half) / np.where(small, 1.0, th))
+    np.multiply(phi, s[:, None], out=q[:, :3])
+    return quat_to_matrix(q, normalise=False)
 
 
 def log_so3(r: np.ndarray) -> np.ndarray:
