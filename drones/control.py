@@ -39,10 +39,15 @@ import numpy as np
 
 from drones.config import data_path, from_table, load_toml, spec
 from drones.model import GRAVITY, QuadrotorModel
-from drones.motors import mix
-from drones.rotations import cross
+from drones.motors import mixer
 
 __all__ = ["ControllerConfig", "Controller", "load_controller"]
+
+# Columns of (z, h, 0) and signs giving the rows of [hat(z); hat(h)], hat(a) b = a x b.
+_HAT_INDEX = np.array([[6, 2, 1], [2, 6, 0], [1, 0, 6], [6, 5, 4], [5, 6, 3], [4, 3, 6]])
+_HAT_SIGN = np.array([[1.0, -1.0, 1.0], [1.0, 1.0, -1.0], [-1.0, 1.0, 1.0]] * 2)
+_YZX = np.array([1, 2, 0])
+_ZXY = np.array([2, 0, 1])
 
 @dataclass(frozen=True)
 class ControllerConfig:
@@ -111,6 +116,10 @@ class Controller:
         self.kR[2] /= self._yaw_w
         self.kW = J * 2.0 * azeta * awn  # N m / (rad/s)
         self.J = J
+        self._half_yaw_w = 0.5 * self._yaw_w
+        self._kR_e = self.kR * np.array([1.0, 1.0, 2.0])  # the yaw error's factor 2 (see below)
+        # w x (J w) for a diagonal J: (Jz - Jy) wy wz, (Jx - Jz) wz wx, (Jy - Jx) wx wy
+        self._j_gyro = J[[2, 0, 1]] - J[[1, 2, 0]]
         self.tan_tilt = float(np.tan(np.radians(c.max_tilt_deg)))
         self.f_min = c.min_thrust_fraction * model.weight_n
         self.f_max = 4.0 * model.max_rotor_thrust_n
@@ -122,28 +131,45 @@ class Controller:
         # 2018), in the body frame's level-flight form: world axes, D_x = D_y assumed.
         self._drag = np.asarray(model.drag_coefficients_n_s_m, dtype=float)
         self.integral = np.zeros((self.n, 3))
-        self.last_collective = np.zeros(self.n)
+        self._mixer = mixer(model)
+        n = self.n
+        # The attitude setpoint the position control holds between its updates (PX4's
+        # vehicle_attitude_setpoint): thrust magnitude (N,) N, and thrust axis and heading (N, 6)
+        # in the body frame of the attitude it was computed at, with their cross-product
+        # matrices (N, 6, 3) (column 6 of the buffer stays 0) to carry them to the present.
+        self._thrust = np.zeros(n)
+        self._axes = np.zeros((n, 7))
+        self._axes[:, 2] = self._axes[:, 3] = 1.0  # level, heading along body x
+        self._axes_hat = self._axes.take(_HAT_INDEX, axis=1) * _HAT_SIGN
+        self._world_axes = np.zeros((n, 2, 3))
+        self._u_now = np.zeros((n, 6))
+        self._du = np.zeros((n, 6, 1))
+        self._e = np.zeros((n, 3))
+        self._wrench = np.zeros((n, 4))
+        # last collective thrust (N,) N: a view, overwritten at every attitude step
+        self.last_collective = self._wrench[:, 0]
 
-    def _attitude_error(self, rotation: np.ndarray, b3d: np.ndarray, head: np.ndarray) -> np.ndarray:
-        """Body-frame attitude error (N, 3), rad-like: ``2 sign(w) v`` of the error quaternion
-        from the present attitude to the desired one (thrust axis ``b3d``, heading ``head``
-        normal to it, any length; world frame), with the yaw part weighted down as PX4 does
-        (see the module docstring)."""
-        both = np.einsum("nji,njk->nik", rotation, np.stack((b3d, head), axis=2))  # body frame
-        zx, zy, zz = both[:, 0, 0], both[:, 1, 0], both[:, 2, 0]
-        hx, hy, hz = both[:, 0, 1], both[:, 1, 1], both[:, 2, 1]
-        c = np.clip(zz, -1.0 + 1e-9, 1.0)  # cosine of the tilt error
+    def _attitude_error(self, u: np.ndarray) -> np.ndarray:
+        """Body-frame attitude error (N, 3), rad-like, yaw part times 1/2 (the 2 is in the yaw
+        gain): ``2 sign(w) v`` of the error quaternion from the present attitude to the desired
+        one, ``u`` (N, 6) = thrust axis and heading (normal to it, any length) in the present
+        body frame, with the yaw part weighted down as PX4 does (see the module docstring)."""
+        zx, zy, zz = u[:, 0], u[:, 1], u[:, 2]
+        hx, hy, hz = u[:, 3], u[:, 4], u[:, 5]
+        c = np.maximum(zz, -1.0 + 1e-9)  # cosine of the tilt error
+        opc = c + 1.0
         # The heading after the tilt: rotate head by the inverse tilt (axis (zy, -zx, 0) x sin).
-        kh = (zy * hx - zx * hy) / (1.0 + c)
-        half = (0.5 * self._yaw_w) * np.arctan2(hy * c - zy * hz - zx * kh, hx * c - zx * hz + zy * kh)
+        kh = (zy * hx - zx * hy) / opc
+        half = np.arctan2(hy * c - zy * hz - zx * kh, hx * c - zx * hz + zy * kh)
+        half *= self._half_yaw_w
         sz, cz = np.sin(half), np.cos(half)
         # tilt quaternion (body frame): vector (z x zd) / (2 cos(a/2)) = (-zy, zx, 0) / (2 tw)
-        tw = np.sqrt(0.5 * (1.0 + c))
-        s = 1.0 / tw
-        e = np.empty((len(c), 3))
-        e[:, 0] = s * (sz * zx - cz * zy)
-        e[:, 1] = s * (cz * zx + sz * zy)
-        e[:, 2] = 2.0 * tw * sz
+        tw = np.sqrt(opc * 0.5)
+        ss, cs = sz / tw, cz / tw
+        e = self._e
+        np.subtract(ss * zx, cs * zy, out=e[:, 0])
+        np.add(cs * zx, ss * zy, out=e[:, 1])
+        np.multiply(tw, sz, out=e[:, 2])
         return e
 
     def reset_integral(self, mask: np.ndarray | None = None) -> None:
@@ -167,11 +193,34 @@ class Controller:
         integrate: np.ndarray,
         position_weight: np.ndarray | None = None,
     ) -> np.ndarray:
-        """Rotor thrusts (N, 4), N, for the estimated state and the setpoints.
+        """Rotor thrusts (N, 4), N, for the estimated state and the setpoints: one
+        :meth:`position_control` and one :meth:`attitude_control` at that attitude.
 
-        ``position``/``velocity`` (N, 3) world m, m/s; ``rotation`` (N, 3, 3) body to world;
-        ``rates`` (N, 3) body rad/s; setpoints (N, 3) world and ``sp_yaw`` (N,) rad;
-        ``integrate`` (N,) bool: which integrators run this step (``dt`` s);
+        ``rates`` (N, 3) body rad/s; for the rest see :meth:`position_control`.
+        """
+        self.position_control(position, velocity, rotation, sp_position, sp_velocity,
+                              sp_acceleration, sp_yaw, dt, integrate, position_weight)
+        return self._mixer.thrusts(self._attitude_wrench(rates, None))[0]
+
+    def position_control(
+        self,
+        position: np.ndarray,
+        velocity: np.ndarray,
+        rotation: np.ndarray,
+        sp_position: np.ndarray,
+        sp_velocity: np.ndarray,
+        sp_acceleration: np.ndarray,
+        sp_yaw: np.ndarray,
+        dt: float,
+        integrate: np.ndarray,
+        position_weight: np.ndarray | None = None,
+    ) -> None:
+        """Update the held attitude setpoint (thrust and desired attitude) from the estimate.
+
+        ``position``/``velocity`` (N, 3) world m, m/s; ``rotation`` (N, 3, 3) body to world,
+        the attitude the setpoint is expressed against (:meth:`attitude_control` carries it to
+        the present with the delta angle turned since); setpoints (N, 3) world and ``sp_yaw``
+        (N,) rad; ``integrate`` (N,) bool: which integrators run over ``dt`` s;
         ``position_weight`` (N, 3) in [0, 1] scales the position gain per axis (0 = the axis
         tracks velocity only, as in a descent without position).
         """
@@ -186,7 +235,7 @@ class Controller:
         lim = c.max_velocity_error_m_s
         np.minimum(e_v, lim, out=e_v)
         np.maximum(e_v, -lim, out=e_v)
-        if c.integral_gain > 0.0:
+        if c.integral_gain > 0.0 and dt > 0.0:
             # Conditional integration (anti-windup): only near the setpoint, so a large step does
             # not wind the integrator up into a slow overshoot.
             near = np.abs(e_p) < c.integral_zone_m
@@ -210,19 +259,43 @@ class Controller:
         horiz = np.sqrt(force[:, 0] ** 2 + force[:, 1] ** 2)
         scale = np.minimum(1.0, (fz * self.tan_tilt) / np.maximum(horiz, 1e-12))
         force[:, :2] *= scale[:, None]
-        collective = (force * rotation[:, :, 2]).sum(axis=1)
-        np.minimum(collective, self.f_max, out=collective)
-        np.maximum(collective, self.f_min, out=collective)
         # Desired attitude from the force direction and the yaw setpoint: b3d along the force,
         # the heading (cos yaw, sin yaw, 0) less its part along b3d (Lee's b1d, unnormalised).
-        b3d = force / np.sqrt((force * force).sum(axis=1))[:, None]
+        norm = np.sqrt((force * force).sum(axis=1), out=self._thrust)
+        world = self._world_axes
+        b3d = np.divide(force, norm[:, None], out=world[:, 0])
         cy, sy = np.cos(sp_yaw), np.sin(sp_yaw)
-        head = b3d * -(b3d[:, 0] * cy + b3d[:, 1] * sy)[:, None]
+        head = np.multiply(b3d, -(b3d[:, 0] * cy + b3d[:, 1] * sy)[:, None], out=world[:, 1])
         head[:, 0] += cy
         head[:, 1] += sy
-        torque = cross(rates, rates * self.J)
-        torque += self.kR * self._attitude_error(rotation, b3d, head)
-        torque -= self.kW * rates
-        self.last_collective = collective
-        return mix(self.model, collective, torque)
+        # in the body frame: rows (R^T b3d)^T = b3d^T R, and their cross-product matrices
+        self._axes[:, :6] = np.matmul(world, rotation).reshape(self.n, 6)
+        np.multiply(self._axes.take(_HAT_INDEX, axis=1), _HAT_SIGN, out=self._axes_hat)
 
+    def attitude_control(self, rates: np.ndarray, delta_angle: np.ndarray | None) -> np.ndarray:
+        """Rotor thrusts (N, 4), N, for the held attitude setpoint, the body ``rates`` (N, 3)
+        rad/s and ``delta_angle`` (N, 3) rad, the rotation turned since the attitude the
+        setpoint was computed against (None: none); the collective thrust is the held
+        thrust's part along the present body z."""
+        return self._mixer.thrusts(self._attitude_wrench(rates, delta_angle))[0]
+
+    def attitude_speeds(self, rates: np.ndarray, delta_angle: np.ndarray | None) -> np.ndarray:
+        """Rotor-speed commands (N, 4), rad/s, of :meth:`attitude_control`."""
+        return self._mixer.speeds(self._attitude_wrench(rates, delta_angle))
+
+    def _attitude_wrench(self, rates: np.ndarray, delta_angle: np.ndarray | None) -> np.ndarray:
+        axes = self._axes[:, :6]
+        if delta_angle is None:
+            u = axes
+        else:  # the setpoint axes in the present body frame: u - d x u = u + hat(u) d
+            np.matmul(self._axes_hat, delta_angle[:, :, None], out=self._du)
+            u = np.add(axes, self._du[:, :, 0], out=self._u_now)
+        wrench = self._wrench
+        collective = np.multiply(self._thrust, u[:, 2], out=wrench[:, 0])
+        np.minimum(collective, self.f_max, out=collective)
+        np.maximum(collective, self.f_min, out=collective)
+        torque = np.multiply(rates.take(_YZX, axis=1), rates.take(_ZXY, axis=1), out=wrench[:, 1:])
+        torque *= self._j_gyro  # w x J w
+        torque += self._kR_e * self._attitude_error(u)
+        torque -= self.kW * rates
+        return wrench

@@ -34,8 +34,11 @@ from drones.rotations import exp_so3, log_so3, matrix_to_quat, quat_to_matrix
 
 __all__ = ["EstimatorConfig", "Estimator"]
 
-_VEE_A = np.array([2, 0, 1])  # vee of a skew part: E[2,1]-E[1,2], E[0,2]-E[2,0], E[1,0]-E[0,1]
-_VEE_B = np.array([1, 2, 0])
+# (9, 3): the vee of the skew part of a row-major 3x3 E, (E[2,1]-E[1,2], E[0,2]-E[2,0],
+# E[1,0]-E[0,1]) / 2, as one product
+_VEE = np.zeros((9, 3))
+for _k, (_a, _b) in enumerate(((7, 5), (2, 6), (3, 1))):
+    _VEE[_a, _k], _VEE[_b, _k] = 0.5, -0.5
 
 
 @dataclass(frozen=True)
@@ -56,6 +59,10 @@ class EstimatorConfig:
     history_s: float = field(default=0.5, metadata=spec(gt=0.0, le=5.0, unit="s"))
     max_sample_interval_s: float = field(
         default=0.05, metadata=spec(gt=0.0, le=1.0, unit="s", doc="cap of dt in the per-sample gains"))
+    filter_rate_hz: float = field(default=120.0, metadata=spec(
+        gt=0.0, le=10000.0, unit="Hz", doc="rate of the filter's prediction and fusion: every "
+        "round(IMU rate / this) IMU samples (at least 1), on their delta angle and velocity "
+        "(PX4's EKF2_PREDICT_US)"))
 
 
 class Estimator:
@@ -73,7 +80,16 @@ class Estimator:
         self._rot = self._corr @ self._r_raw  # their product, kept current (read every step)
         self.gyro_bias = np.zeros((n, 3))
         self.accel_bias = np.zeros((n, 3))  # body frame, m/s^2
-        self.rates = np.zeros((n, 3))
+        self.rates = np.zeros((n, 3))  # the latest IMU sample's, bias removed; rad/s body
+        # Multi-rate (PX4's EKF2): IMU samples are summed into a delta angle and a delta
+        # velocity, the filter predicts every ``every`` samples on their sums (``filter_dt``).
+        self.every = max(1, int(round(1.0 / (self.config.filter_rate_hz * self.dt))))
+        self.filter_dt = self.every * self.dt
+        self.samples = 0  # IMU samples summed since the last filter update
+        self.delta_angle = np.zeros((n, 3))  # rad, body: turned since the last filter update
+        self._accel_sum = np.zeros((n, 3))  # sum of the specific force samples, m/s^2
+        self.accel_mean = np.zeros((n, 3))  # bias-free mean specific force of the last update
+        self.time = -np.inf  # time of the filter state (its last update), s
         self.initialised = np.zeros(n, dtype=bool)
         self.last_capture = np.full(n, -np.inf)
         self.since_gap = np.zeros(n, dtype=int)
@@ -82,14 +98,15 @@ class Estimator:
         self.latency_sum = np.zeros(n)
         self.latency_count = np.zeros(n, dtype=int)
         self.last_latency = np.full(n, np.nan)
-        h = int(np.ceil(self.config.history_s / self.dt)) + 2
+        h = int(np.ceil(self.config.history_s / self.filter_dt)) + 2
         self._h = h
         self._times = np.full(h, -np.inf)
         self._pbuf = np.zeros((h, n, 3))  # position minus the cumulative offset at record time
         self._rbuf = np.broadcast_to(np.eye(3), (h, n, 3, 3)).copy()
         self._offset = np.zeros((n, 3))
+        self._all = np.arange(n)
         self._head = -1
-        self._steps = 0
+        self._updates = 0
         self._g = np.array([0.0, 0.0, -GRAVITY])
 
     # --- outputs ---
@@ -115,28 +132,58 @@ class Estimator:
             return self.latency_sum / self.latency_count
 
     # --- propagation ---
-    def predict(self, now: float, gyro: np.ndarray, accel: np.ndarray) -> None:
-        """Propagate by ``dt`` to ``now`` with body rates ``gyro`` (N, 3) rad/s and specific force
-        ``accel`` (N, 3) m/s^2 measured over the step, and record the state in the history."""
-        dt = self.dt
-        w = gyro - self.gyro_bias
-        self.rates = w
-        r = self._rot
-        a_world = (r @ (accel - self.accel_bias)[:, :, None])[:, :, 0]
-        a_world[:, 2] -= GRAVITY
-        self.position += self.velocity * dt
-        self.position += (0.5 * dt * dt) * a_world
-        self.velocity += dt * a_world
-        self._r_raw = self._r_raw @ exp_so3(w * dt)
-        self._steps += 1
-        if self._steps % 256 == 0:  # keep the product of many small rotations orthonormal
+    def predict(self, now: float, gyro: np.ndarray, accel: np.ndarray) -> bool:
+        """Take the IMU sample of the step ending at ``now``: body rates ``gyro`` (N, 3) rad/s and
+        specific force ``accel`` (N, 3) m/s^2. Every ``every``-th sample the filter propagates
+        its state to ``now`` on the summed samples and records it in the history: True then.
+
+        As PX4's EKF2, which predicts on IMU data down-sampled to ``EKF2_PREDICT_US`` (10 ms;
+        ``src/modules/ekf2/EKF/imu_down_sampler``) and keeps an output predictor at the IMU
+        rate: between updates :attr:`rates` and :attr:`delta_angle` are current (the attitude
+        controller turns the filter's attitude by the delta angle), position, velocity and
+        :attr:`rotation` are the filter's at :attr:`time`.
+        """
+        rates = np.subtract(gyro, self.gyro_bias, out=self.rates)
+        self.samples += 1
+        if self.samples == 1:
+            np.multiply(rates, self.dt, out=self.delta_angle)
+            np.copyto(self._accel_sum, accel)
+        else:
+            self.delta_angle += rates * self.dt
+            self._accel_sum += accel
+        if self.samples < self.every:
+            return False
+        self._propagate(now)
+        return True
+
+    def _propagate(self, now: float) -> None:
+        T = self.filter_dt
+        if self._times[self._head] < now - 1.5 * T:  # first update (or a gap): the state before
+            self._record(now - T)
+        a_body = np.multiply(self._accel_sum, 1.0 / self.samples, out=self.accel_mean)
+        a_body -= self.accel_bias
+        rot_then = self._rot
+        self._r_raw = self._r_raw @ exp_so3(self.delta_angle)
+        self._updates += 1
+        if self._updates % 256 == 0:  # keep the product of many small rotations orthonormal
             self._r_raw = quat_to_matrix(matrix_to_quat(self._r_raw))
+        self._rot = self._corr @ self._r_raw
+        # the mean rotation over the interval (midpoint rule) takes the mean force to the world
+        a_world = np.matmul(rot_then + self._rot, a_body[:, :, None])[:, :, 0]
+        a_world *= 0.5
+        a_world += self._g
+        self.position += (self.velocity + (0.5 * T) * a_world) * T
+        self.velocity += T * a_world
+        self.samples = 0
+        self.time = now
+        self._record(now)
+
+    def _record(self, t: float) -> None:
         head = (self._head + 1) % self._h
         self._head = head
-        self._times[head] = now
+        self._times[head] = t
         np.subtract(self.position, self._offset, out=self._pbuf[head])
         self._rbuf[head] = self._r_raw
-        self._rot = self._corr @ self._r_raw
 
     # --- correction ---
     def fuse(
@@ -175,22 +222,66 @@ class Estimator:
             self._fuse_unique(now, vehicles[take], capture_times[take], positions[take],
                               quaternions[take], arrival[take])
 
-    def _fuse_unique(self, now, veh, tc, z_p, z_q, t_arrival) -> None:
-        c = self.config
-        # The two history slots around each capture time (the history is on the uniform IMU
-        # grid): the position is interpolated between them, the attitude taken from the nearer.
-        h, head = self._h, self._head
-        back_f = np.maximum((self._times[head] - tc) * (1.0 / self.dt), 0.0)
+    def _slots(self, tc):
+        """History slots around capture times ``tc`` (a float, or (M,)): newer slot ``k``, older
+        ``k1``, weight ``w`` of the older one, and whether both hold the history around it (the
+        history is on the uniform filter grid; the position is interpolated between them)."""
+        h, head, times = self._h, self._head, self._times
+        if isinstance(tc, float):
+            back_f = max((times[head] - tc) / self.filter_dt, 0.0)
+            back = int(np.floor(back_f + 1e-6))
+            w = min(max(back_f - back, 0.0), 1.0)
+            k, k1 = (head - min(back, h - 1)) % h, (head - min(back + 1, h - 1)) % h
+            found = bool(back + 1 < h and times[k] >= tc - 1e-9 and times[k1] <= tc + 1e-9
+                         and times[k] - times[k1] <= 1.5 * self.filter_dt)
+            return k, k1, w, found
+        back_f = np.maximum((times[head] - tc) * (1.0 / self.filter_dt), 0.0)
         back = np.floor(back_f + 1e-6).astype(int)
         w = np.clip(back_f - back, 0.0, 1.0)
         k = (head - np.minimum(back, h - 1)) % h
         k1 = (head - np.minimum(back + 1, h - 1)) % h
-        found = (back + 1 < h) & (self._times[k] >= tc - 1e-9) & (self._times[k1] <= tc + 1e-9) & (
-            self._times[k] - self._times[k1] <= 1.5 * self.dt)
-        last = self.last_capture[veh]
-        gap = tc - last
+        found = (back + 1 < h) & (times[k] >= tc - 1e-9) & (times[k1] <= tc + 1e-9) & (
+            times[k] - times[k1] <= 1.5 * self.filter_dt)
+        return k, k1, w, found
+
+    def _gains(self, gap, reset, any_reset: bool, sel):
+        """Per-pose gains (kp, kv, ka, kb, kab) for ``gap`` s since each vehicle's last pose
+        (floats when every pose has the same gap and none resets, else (M, 1))."""
+        c = self.config
+        wn = c.position_bandwidth_rad_s
+        if not any_reset and (len(gap) == 1 or gap[0] == gap[-1] and (gap == gap[0]).all()):
+            step = min(float(gap[0]), c.max_sample_interval_s)
+            kp, ka = min(2.0 * c.position_zeta * wn * step, 1.0), min(c.attitude_gain_1_s * step, 1.0)
+            kv, kb, kab = wn * wn * step, c.gyro_bias_gain_1_s2 * step, c.accel_bias_gain_1_s3 * step
+        else:
+            step = np.minimum(gap, c.max_sample_interval_s)[:, None]  # inf (first pose) -> cap
+            kp = np.minimum((2.0 * c.position_zeta * wn) * step, 1.0)
+            kv = (wn * wn) * step
+            ka = np.minimum(c.attitude_gain_1_s * step, 1.0)
+            kb = c.gyro_bias_gain_1_s2 * step
+            kab = c.accel_bias_gain_1_s3 * step
+        # the accelerometer bias learns once the position filter has settled after a reset
+        kab = kab * (self.since_gap[sel] >= c.accel_bias_after_samples)[:, None]
+        if any_reset:
+            r = reset[:, None]
+            kp, kv, ka = np.where(r, 1.0, kp), np.where(r, 0.0, kv), np.where(r, 1.0, ka)
+            kb, kab = np.where(r, 0.0, kb), np.where(r, 0.0, kab)
+            first = ~self.initialised[sel]
+            if first.any():
+                self.velocity[np.arange(self.n)[sel][first]] = 0.0
+                kv = np.where(first[:, None], 0.0, kv)
+        return kp, kv, ka, kb, kab
+
+    def _fuse_unique(self, now, veh, tc, z_p, z_q, t_arrival) -> None:
+        c = self.config
+        m = len(veh)
+        # Every vehicle once and in order (a motion-capture frame): slices instead of indexing.
+        sel = slice(None) if m == self.n and (m == 1 or (veh == self._all).all()) else veh
+        one_time = m == 1 or tc[0] == tc[-1] and (tc == tc[0]).all()
+        k, k1, w, found = self._slots(float(tc[0]) if one_time else tc)
+        gap = tc - self.last_capture[sel]
         fresh = gap > 0.0
-        reset = (~self.initialised[veh]) | (gap > c.degraded_after_s)
+        reset = (~self.initialised[sel]) | (gap > c.degraded_after_s)
         any_reset = bool(reset.any())
         # Too old for the history: usable only as a reset (with the velocity to bring it forward).
         usable = fresh & (found | reset) if any_reset else fresh & found
@@ -198,61 +289,54 @@ class Estimator:
             self.dropped_old[veh[~usable & fresh]] += 1
             if not usable.any():
                 return
-            veh, tc, z_p, z_q, k = veh[usable], tc[usable], z_p[usable], z_q[usable], k[usable]
-            k1, w, t_arrival = k1[usable], w[usable], t_arrival[usable]
-            found, reset, gap = found[usable], reset[usable], gap[usable]
-        wc = w[:, None]
-        p_hist = self._pbuf[k, veh] * (1.0 - wc) + self._pbuf[k1, veh] * wc + self._offset[veh]
-        r_hist = self._rbuf[np.where(w < 0.5, k, k1), veh]
-        if found.all():
+            sel = veh = veh[usable]
+            tc, z_p, z_q, t_arrival = tc[usable], z_p[usable], z_q[usable], t_arrival[usable]
+            reset, gap = reset[usable], gap[usable]
+            if not one_time:
+                k, k1, w, found = k[usable], k1[usable], w[usable], found[usable]
+        if one_time:
+            p_hist = self._pbuf[k, sel] * (1.0 - w) + self._pbuf[k1, sel] * w
+            r_hist = self._rbuf[k if w < 0.5 else k1, sel]
+            found_all = found
+        else:
+            wc = w[:, None]
+            p_hist = self._pbuf[k, veh] * (1.0 - wc) + self._pbuf[k1, veh] * wc
+            r_hist = self._rbuf[np.where(w < 0.5, k, k1), veh]
+            found_all = bool(found.all())
+        p_hist += self._offset[sel]
+        if found_all:
             p_then, r_raw_then = p_hist, r_hist
         else:
-            p_then = np.where(found[:, None], p_hist,
-                              self.position[veh] - self.velocity[veh] * (now - tc)[:, None])
-            r_raw_then = np.where(found[:, None, None], r_hist, self._r_raw[veh])
-        r_then = self._corr[veh] @ r_raw_then
+            t_state = self.time if self.time > -np.inf else float(now)
+            back = (t_state - tc)[:, None]  # before the filter's time (or after it: forward)
+            found = np.broadcast_to(found, (len(tc),))
+            p_then = np.where(found[:, None], p_hist, self.position[sel] - self.velocity[sel] * back)
+            r_raw_then = np.where(found[:, None, None], r_hist, self._r_raw[sel])
+        r_then = self._corr[sel] @ r_raw_then
         e_p = z_p - p_then
         # world frame, estimate -> measurement; sin(angle) axis is the angle to 2e-5 below 0.03 rad
         e_mat = quat_to_matrix(z_q) @ np.transpose(r_then, (0, 2, 1))
-        e_r = 0.5 * (e_mat[:, _VEE_A, _VEE_B] - e_mat[:, _VEE_B, _VEE_A])
-        if any_reset or (e_r * e_r).sum(axis=1).max() > 1e-3:
+        e_r = e_mat.reshape(-1, 9) @ _VEE
+        if any_reset or (e_r * e_r).max() > 1e-3 / 3.0:
             e_r = log_so3(e_mat)
-
-        step = np.minimum(gap, c.max_sample_interval_s)  # gap > 0 here; inf (first pose) -> cap
-        wn = c.position_bandwidth_rad_s
-        kp = np.minimum((2.0 * c.position_zeta * wn) * step, 1.0)[:, None]
-        kv = ((wn * wn) * step)[:, None]
-        ka = np.minimum(c.attitude_gain_1_s * step, 1.0)[:, None]
-        kb = (c.gyro_bias_gain_1_s2 * step)[:, None]
-        # the accelerometer bias learns once the position filter has settled after a reset
-        kab = (c.accel_bias_gain_1_s3 * step * (self.since_gap[veh] >= c.accel_bias_after_samples))[:, None]
-        if any_reset:
-            r = reset[:, None]
-            kp = np.where(r, 1.0, kp)
-            kv = np.where(r, 0.0, kv)
-            ka = np.where(r, 1.0, ka)
-            kb = np.where(r, 0.0, kb)
-            kab = np.where(r, 0.0, kab)
-            first = ~self.initialised[veh]
-            if first.any():
-                self.velocity[veh[first]] = 0.0
-                kv = np.where(first[:, None], 0.0, kv)
+        kp, kv, ka, kb, kab = self._gains(gap, reset, any_reset, sel)
         dp = kp * e_p
-        self.position[veh] += dp
-        self._offset[veh] += dp
-        self.velocity[veh] += kv * e_p
-        self._corr[veh] = exp_so3(ka * e_r) @ self._corr[veh]
-        self._rot[veh] = self._corr[veh] @ self._r_raw[veh]
+        self.position[sel] += dp
+        self._offset[sel] += dp
+        self.velocity[sel] += kv * e_p
+        corr = exp_so3(ka * e_r) @ self._corr[sel]
+        self._corr[sel] = corr
+        self._rot[sel] = corr @ self._r_raw[sel]
         # body frame: attitude error (gyro bias) and position error (accelerometer bias, the
-        # third integrator of the position filter)
-        body = np.einsum("nji,njk->nik", r_then, np.stack((e_r, e_p), axis=2))
-        self.gyro_bias[veh] -= kb * body[:, :, 0]
-        self.accel_bias[veh] -= kab * body[:, :, 1]
-        self.initialised[veh] = True
-        counted = self.since_gap[veh] + 1
-        self.since_gap[veh] = np.where(reset, 1, counted) if any_reset else counted
-        self.last_capture[veh] = tc
+        # third integrator of the position filter); rows v^T R = (R^T v)^T
+        body = np.matmul(np.stack((e_r, e_p), axis=1), r_then)
+        self.gyro_bias[sel] -= kb * body[:, 0]
+        self.accel_bias[sel] -= kab * body[:, 1]
+        self.initialised[sel] = True
+        counted = self.since_gap[sel] + 1
+        self.since_gap[sel] = np.where(reset, 1, counted) if any_reset else counted
+        self.last_capture[sel] = tc
         lat = t_arrival - tc
-        self.latency_sum[veh] += lat
-        self.latency_count[veh] += 1
-        self.last_latency[veh] = lat
+        self.latency_sum[sel] += lat
+        self.latency_count[sel] += 1
+        self.last_latency[sel] = lat

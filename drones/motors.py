@@ -4,7 +4,7 @@ Everything is vectorised over N vehicles of one :class:`~drones.model.QuadrotorM
 are (N, 4) in the model's rotor order. Rotor thrust is ``kf w^2`` along body +z at the rotor hub;
 rotor drag torque on the body is ``-spin km w^2`` about body z (see :mod:`drones.model`).
 
-The mixer (:func:`mix`) turns a wrench demand (collective thrust and body torques) into rotor
+The mixer (:class:`Mixer`, :func:`mix`) turns a wrench demand (collective thrust and body torques) into rotor
 thrusts within the rotor limits. When the demand cannot be met it gives up yaw first, then
 shifts the collective thrust, and keeps roll and pitch (attitude matters more than yaw or
 altitude for not falling out of the sky); only what is still out of range is clipped.
@@ -16,7 +16,7 @@ import numpy as np
 
 from drones.model import QuadrotorModel
 
-__all__ = ["Motors", "mix", "thrusts_to_speeds"]
+__all__ = ["Motors", "Mixer", "mix", "mixer", "thrusts_to_speeds"]
 
 
 class Motors:
@@ -75,23 +75,59 @@ def thrusts_to_speeds(model: QuadrotorModel, thrusts: np.ndarray) -> np.ndarray:
     return np.minimum(np.maximum(w, model.rotor_speed_min_rad_s), model.rotor_speed_max_rad_s)
 
 
-class _MixerCache:
+class Mixer:
+    """The motor mixer of ``model``: wrench (collective thrust, body torques) to rotor thrusts
+    and rotor speeds, with the saturation priority of :func:`mix`."""
+
     def __init__(self, model: QuadrotorModel) -> None:
+        self.model = model
         inv = np.linalg.inv(model.allocation_matrix)  # (4 rotors, 4 wrench components)
-        self.inv = inv
-        self.inv_rp = inv[:, :3]  # collective, Mx, My
-        self.inv_yaw = inv[:, 3]
+        self._inv_t = np.ascontiguousarray(inv.T)
+        self._inv_yaw = inv[:, 3]
         self.fmin = model.min_rotor_thrust_n
         self.fmax = model.max_rotor_thrust_n
+        self._inv_kf = 1.0 / model.thrust_coefficient
+
+    def thrusts(self, wrench: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Rotor thrusts (N, 4), N, for ``wrench`` (N, 4): collective thrust N, body torques
+        N m; and whether every rotor was inside its range (nothing given up or clipped)."""
+        f = wrench @ self._inv_t
+        if f.min() >= self.fmin and f.max() <= self.fmax:
+            return f, True  # the common case: every rotor inside its range
+        yaw = wrench[:, 3:4] * self._inv_yaw[None, :]  # (N, 4)
+        base = f - yaw
+        # 1. Scale yaw down until every rotor is inside its range (if the base alone is).
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s_hi = np.where((f > self.fmax) & (yaw > 0), (self.fmax - base) / yaw, 1.0)
+            s_lo = np.where((f < self.fmin) & (yaw < 0), (self.fmin - base) / yaw, 1.0)
+        s = np.clip(np.minimum(s_hi, s_lo).min(axis=1, keepdims=True), 0.0, 1.0)
+        f = base + s * yaw
+        # 2. Shift the collective thrust to bring the extremes inside, as far as the range allows.
+        over = f.max(axis=1) - self.fmax
+        under = self.fmin - f.min(axis=1)
+        shift = np.where(over > 0, -np.minimum(over, np.maximum(-under, 0.0)), 0.0)
+        shift = np.where(under > 0, np.minimum(under, np.maximum(-over, 0.0)), shift)
+        f = f + shift[:, None]
+        # 3. What still does not fit is clipped.
+        return np.clip(f, self.fmin, self.fmax), False
+
+    def speeds(self, wrench: np.ndarray) -> np.ndarray:
+        """Rotor-speed commands (N, 4), rad/s, for ``wrench`` (N, 4) (see :meth:`thrusts`)."""
+        f, inside = self.thrusts(wrench)
+        if inside:  # thrusts within [fmin, fmax]: the speeds are within their limits
+            f *= self._inv_kf
+            return np.sqrt(f, out=f)
+        return thrusts_to_speeds(self.model, f)
 
 
-_CACHE: dict[int, tuple[QuadrotorModel, _MixerCache]] = {}
+_CACHE: dict[int, tuple[QuadrotorModel, Mixer]] = {}
 
 
-def _cache(model: QuadrotorModel) -> _MixerCache:
+def mixer(model: QuadrotorModel) -> Mixer:
+    """The (cached) :class:`Mixer` of ``model``."""
     hit = _CACHE.get(id(model))
     if hit is None or hit[0] is not model:
-        hit = (model, _MixerCache(model))
+        hit = (model, Mixer(model))
         _CACHE[id(model)] = hit
     return hit[1]
 
@@ -101,27 +137,7 @@ def mix(model: QuadrotorModel, collective: np.ndarray, torques: np.ndarray) -> n
 
     Saturation priority: roll/pitch torque, then collective thrust, then yaw torque.
     """
-    c = _cache(model)
-    n = len(collective)
-    wrench = np.empty((n, 4))
+    wrench = np.empty((len(collective), 4))
     wrench[:, 0] = collective
     wrench[:, 1:] = torques
-    f = wrench @ c.inv.T
-    if f.min() >= c.fmin and f.max() <= c.fmax:
-        return f  # the common case: every rotor inside its range
-    yaw = torques[:, 2:3] * c.inv_yaw[None, :]  # (N, 4)
-    base = f - yaw
-    # 1. Scale yaw down until every rotor is inside its range (if the base alone is).
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s_hi = np.where((f > c.fmax) & (yaw > 0), (c.fmax - base) / yaw, 1.0)
-        s_lo = np.where((f < c.fmin) & (yaw < 0), (c.fmin - base) / yaw, 1.0)
-    s = np.clip(np.minimum(s_hi, s_lo).min(axis=1, keepdims=True), 0.0, 1.0)
-    f = base + s * yaw
-    # 2. Shift the collective thrust to bring the extremes inside, as far as the range allows.
-    over = f.max(axis=1) - c.fmax
-    under = c.fmin - f.min(axis=1)
-    shift = np.where(over > 0, -np.minimum(over, np.maximum(-under, 0.0)), 0.0)
-    shift = np.where(under > 0, np.minimum(under, np.maximum(-over, 0.0)), shift)
-    f = f + shift[:, None]
-    # 3. What still does not fit is clipped.
-    return np.clip(f, c.fmin, c.fmax)
+    return mixer(model).thrusts(wrench)[0]

@@ -51,7 +51,6 @@ from drones.control import Controller, ControllerConfig
 from drones.estimator import Estimator, EstimatorConfig
 from drones.hover_thrust import HoverThrustEstimator
 from drones.model import QuadrotorModel
-from drones.motors import thrusts_to_speeds
 from drones.rotations import yaw_of
 from drones.takeoff import takeoff_reference
 
@@ -154,8 +153,15 @@ class Onboard:
         self._rejecting = np.zeros(n, dtype=bool)  # the last pose of each vehicle was rejected
         self._cos_fail = float(np.cos(self.config.failure_tilt_rad))
         tau = self.config.hover_thrust_time_constant_s
-        self._hte_every = max(1, int(round(1.0 / (60.0 * dt))))  # ~60 Hz, as PX4's runs
-        self.hover_thrust = HoverThrustEstimator(model, n, dt * self._hte_every, tau) if tau > 0.0 else None
+        fdt = self.estimator.filter_dt
+        self._hte_every = max(1, int(round(1.0 / (60.0 * fdt))))  # filter updates; ~60 Hz, as PX4's
+        self.hover_thrust = HoverThrustEstimator(model, n, fdt * self._hte_every, tau) if tau > 0.0 else None
+        self._updates = 0
+        # Held between position-control updates: which vehicles fly, the commands of the others.
+        self._flying = np.zeros(n, dtype=bool)
+        self._all_flying = self._any_flying = False
+        self._ground_commands = np.zeros((n, 4))
+        self._dirty = True  # a command changed modes or targets: position control at the next step
 
     # --- status ---
     @property
@@ -194,6 +200,7 @@ class Onboard:
 
     def arm(self, which=None) -> dict[int, str]:
         """Arm the selected vehicles (motors to idle on the ground)."""
+        self._dirty = True
         sel = self._sel(which)
         refused: dict[int, str] = {}
         degraded = self.degraded()
@@ -216,6 +223,7 @@ class Onboard:
 
     def takeoff(self, altitude_m: float, which=None) -> dict[int, str]:
         """Climb to ``altitude_m`` above the present position of each selected vehicle."""
+        self._dirty = True
         sel = self._sel(which)
         refused: dict[int, str] = {}
         if not (0.0 < altitude_m <= self.config.max_takeoff_altitude_m):
@@ -244,6 +252,7 @@ class Onboard:
 
     def hold(self, which=None) -> dict[int, str]:
         """Hold the present (estimated) position; latched until :meth:`offboard`."""
+        self._dirty = True
         sel = self._sel(which) & self.in_air
         refused = {int(i): "not in the air" for i in np.flatnonzero(self._sel(which) & ~self.in_air)}
         sel &= self.mode != Mode.FAILSAFE_HOLD
@@ -254,6 +263,7 @@ class Onboard:
 
     def offboard(self, which=None) -> dict[int, str]:
         """Release a commanded hold: the selected vehicles follow setpoints again."""
+        self._dirty = True
         sel = self._sel(which)
         self.hold_latched[sel] = False
         refused = {int(i): "not in the air" for i in np.flatnonzero(sel & ~self.in_air)}
@@ -261,6 +271,7 @@ class Onboard:
 
     def land(self, which=None) -> dict[int, str]:
         """Descend and disarm on touch-down."""
+        self._dirty = True
         sel = self._sel(which)
         refused = {int(i): "not in the air" for i in np.flatnonzero(sel & ~self.in_air)}
         go = sel & self.in_air & ~_LANDING[self.mode]
@@ -274,6 +285,7 @@ class Onboard:
 
     def kill(self, which=None) -> None:
         """Motors off at once."""
+        self._dirty = True
         sel = self._sel(which)
         self.mode[sel] = Mode.KILLED
 
@@ -332,7 +344,7 @@ class Onboard:
             est = self.estimator
             finite = np.isfinite(p).all(axis=1) & np.isfinite(q).all(axis=1) & np.isfinite(tc)
             with np.errstate(invalid="ignore"):
-                then = est.position[v] - est.velocity[v] * (self.time - tc)[:, None]
+                then = est.position[v] - est.velocity[v] * (est.time - tc)[:, None]
                 far = np.linalg.norm(p - then, axis=1) > self.config.mocap_gate_m
             ok = finite & ~(far & ~est.degraded(self.time)[v])
             if not ok.all():
@@ -349,27 +361,51 @@ class Onboard:
 
     # --- the loop ---
     def step(self, now: float, gyro: np.ndarray, accel: np.ndarray) -> np.ndarray:
-        """One physics step at time ``now``: IMU in, rotor-speed commands (N, 4) rad/s out."""
+        """One physics step at time ``now``: IMU in, rotor-speed commands (N, 4) rad/s out.
+
+        Multi-rate, as PX4's modules: the IMU sample goes into the estimator's delta angle and
+        velocity every step; on a filter update (``EstimatorConfig.filter_rate_hz``: EKF2's
+        prediction) the motion-capture poses that arrived are fused, the mode logic and the
+        position controller run (PX4's ``mc_pos_control`` runs on each
+        ``vehicle_local_position``); every ``control_every``-th step the attitude and rate
+        control and the mixer run (``mc_att_control``, ``mc_rate_control``) on the held
+        attitude setpoint, turned to the present attitude by the delta angle (EKF2's output
+        predictor).
+        """
         self.time = now
         est = self.estimator
-        est.predict(now, gyro, accel)
-        if self.hover_thrust is not None and self._steps % self._hte_every == 0:
-            self.hover_thrust.update(self.controller.mass, self.controller.last_collective,
-                                     est.rotation, accel - est.accel_bias, est.position[:, 2],
-                                     est.velocity[:, 2], _FLYING[self.mode])
-        if self._pending:
-            pend, self._pending = self._pending, []
-            if len(pend) == 1:
-                est.fuse(now, *pend[0])
-            else:
-                est.fuse(now, *(np.concatenate([p[j] for p in pend]) for j in range(5)))
-        self._modes(now)
+        if est.predict(now, gyro, accel):
+            self._updates += 1
+            if self.hover_thrust is not None and self._updates % self._hte_every == 0:
+                self.hover_thrust.update(self.controller.mass, self.controller.last_collective,
+                                         est.rotation, est.accel_mean, est.position[:, 2],
+                                         est.velocity[:, 2], _FLYING[self.mode])
+            if self._pending:
+                pend, self._pending = self._pending, []
+                if len(pend) == 1:
+                    est.fuse(now, *pend[0])
+                else:
+                    est.fuse(now, *(np.concatenate([p[j] for p in pend]) for j in range(5)))
+            self._modes(now, est.filter_dt)
+            self._position_control(est.filter_dt)
+        elif self._dirty:  # a command since the last update: new targets now, no integration
+            self._position_control(0.0)
         if self._steps % self.config.control_every == 0:
-            self.rotor_commands = self._control(self.dt * self.config.control_every)
+            self.rotor_commands = self._rotors()
         self._steps += 1
         return self.rotor_commands
 
-    def _modes(self, now: float) -> None:
+    def _rotors(self) -> np.ndarray:
+        """Rotor-speed commands (N, 4): attitude control and mixer for the flying vehicles."""
+        if not self._any_flying:
+            return self._ground_commands.copy()
+        est = self.estimator
+        speeds = self.controller.attitude_speeds(est.rates, est.delta_angle if est.samples else None)
+        if self._all_flying:
+            return speeds
+        return np.where(self._flying[:, None], speeds, self._ground_commands)
+
+    def _modes(self, now: float, dt: float) -> None:
         c = self.config
         mode = self.mode
         est = self.estimator
@@ -415,7 +451,7 @@ class Onboard:
         if count[Mode.TAKEOFF]:
             tk = mode == Mode.TAKEOFF
             z, v, a = takeoff_reference(self.takeoff_ref_z[tk], self.takeoff_ref_v[tk],
-                                        self.takeoff_target[tk, 2], self.dt,
+                                        self.takeoff_target[tk, 2], dt,
                                         c.takeoff_acceleration_m_s2, c.takeoff_speed_m_s)
             self.takeoff_ref_z[tk], self.takeoff_ref_v[tk], self.takeoff_ref_a[tk] = z, v, a
             done = tk & (self.takeoff_ref_z >= self.takeoff_target[:, 2] - 0.001) & (
@@ -439,26 +475,30 @@ class Onboard:
         if count[Mode.LAND] or count[Mode.FAILSAFE_LAND]:
             landing = _LANDING[mode]
             still = np.abs(est.velocity[:, 2]) < c.land_detect_speed_m_s
-            self.still_time = np.where(landing & still, self.still_time + self.dt, 0.0)
+            self.still_time = np.where(landing & still, self.still_time + dt, 0.0)
             touched = landing & (self.still_time >= c.land_detect_time_s)
             mode[touched] = Mode.DISARMED
             for i in np.flatnonzero(touched):
                 self._event(i, "landed", "touch-down detected: disarmed")
 
-    def _control(self, dt: float) -> np.ndarray:
+    def _position_control(self, dt: float) -> None:
+        """Position control of the flying vehicles over ``dt`` s (0: targets only, no integration);
+        the commands of the others (idle speed when armed on the ground, else 0)."""
+        self._dirty = False
         mode = self.mode
         flying = _FLYING[mode]
-        if flying.all():
-            return thrusts_to_speeds(self.model, self._thrusts(mode, flying, dt))
-        cmd = np.zeros((self.n, 4))
-        cmd[mode == Mode.IDLE] = self._idle
-        if not flying.any():
-            self.controller.reset_integral()
-            return cmd
-        cmd[flying] = thrusts_to_speeds(self.model, self._thrusts(mode, flying, dt))[flying]
-        return cmd
+        self._all_flying = bool(flying.all())
+        self._any_flying = self._all_flying or bool(flying.any())
+        self._flying = flying
+        if not self._all_flying:
+            self._ground_commands = np.zeros((self.n, 4))
+            self._ground_commands[mode == Mode.IDLE] = self._idle
+            if not self._any_flying:
+                self.controller.reset_integral()
+                return
+        self._thrusts(mode, flying, dt)
 
-    def _thrusts(self, mode: np.ndarray, flying: np.ndarray, dt: float) -> np.ndarray:
+    def _thrusts(self, mode: np.ndarray, flying: np.ndarray, dt: float) -> None:
         est = self.estimator
         all_off = bool((mode == Mode.OFFBOARD).all())
         if all_off:  # the steady state of a formation flight: every vehicle on its setpoints
@@ -493,7 +533,5 @@ class Onboard:
             climbing = tk & (self.takeoff_ref_z < self.takeoff_target[:, 2])
             integrate = flying & ~landing & ~climbing
             self.controller.reset_integral(~flying)
-        thrusts = self.controller.update(
-            est.position, est.velocity, est.rotation, est.rates, p_d, v_d, a_d, yaw_d, dt,
-            integrate, weight)
-        return thrusts
+        self.controller.position_control(est.position, est.velocity, est.rotation, p_d, v_d, a_d,
+                                         yaw_d, dt, integrate, weight)
