@@ -130,6 +130,7 @@ class Controller:
         # Scaramuzza, "Differential flatness of quadrotor dynamics subject to rotor drag", RA-L
         # 2018), in the body frame's level-flight form: world axes, D_x = D_y assumed.
         self._drag = np.asarray(model.drag_coefficients_n_s_m, dtype=float)
+        self._gravity = np.array([0.0, 0.0, GRAVITY])
         self.integral = np.zeros((self.n, 3))
         self._mixer = mixer(model)
         n = self.n
@@ -141,7 +142,8 @@ class Controller:
         self._axes = np.zeros((n, 7))
         self._axes[:, 2] = self._axes[:, 3] = 1.0  # level, heading along body x
         self._axes_hat = self._axes.take(_HAT_INDEX, axis=1) * _HAT_SIGN
-        self._world_axes = np.zeros((n, 2, 3))
+        self._world_axes = np.zeros((n, 2, 3))  # thrust axis and heading, world frame
+        self._yaw_axis = np.zeros((n, 3))
         self._u_now = np.zeros((n, 6))
         self._du = np.zeros((n, 6, 1))
         self._e = np.zeros((n, 3))
@@ -249,25 +251,25 @@ class Controller:
         force += self.kd * e_v
         force += sp_acceleration
         force += self.integral
-        force[:, 2] += GRAVITY
+        force += self._gravity
         force *= self.mass
         force += self._drag * sp_velocity  # drag feed-forward (level-flight form)
         fz = force[:, 2]  # a view: clamping it clamps force
         np.minimum(fz, self.f_max, out=fz)
         np.maximum(fz, self.f_min, out=fz)
         # Tilt limit on the horizontal part.
-        horiz = np.sqrt(force[:, 0] ** 2 + force[:, 1] ** 2)
+        horiz = np.hypot(force[:, 0], force[:, 1])
         scale = np.minimum(1.0, (fz * self.tan_tilt) / np.maximum(horiz, 1e-12))
         force[:, :2] *= scale[:, None]
         # Desired attitude from the force direction and the yaw setpoint: b3d along the force,
         # the heading (cos yaw, sin yaw, 0) less its part along b3d (Lee's b1d, unnormalised).
-        norm = np.sqrt((force * force).sum(axis=1), out=self._thrust)
+        norm = np.hypot(horiz * scale, fz, out=self._thrust)
         world = self._world_axes
         b3d = np.divide(force, norm[:, None], out=world[:, 0])
-        cy, sy = np.cos(sp_yaw), np.sin(sp_yaw)
-        head = np.multiply(b3d, -(b3d[:, 0] * cy + b3d[:, 1] * sy)[:, None], out=world[:, 1])
-        head[:, 0] += cy
-        head[:, 1] += sy
+        yaw_axis = self._yaw_axis  # (cos yaw, sin yaw, 0)
+        cy = np.cos(sp_yaw, out=yaw_axis[:, 0])
+        sy = np.sin(sp_yaw, out=yaw_axis[:, 1])
+        np.subtract(yaw_axis, b3d * (b3d[:, 0] * cy + b3d[:, 1] * sy)[:, None], out=world[:, 1])
         # in the body frame: rows (R^T b3d)^T = b3d^T R, and their cross-product matrices
         self._axes[:, :6] = np.matmul(world, rotation).reshape(self.n, 6)
         np.multiply(self._axes.take(_HAT_INDEX, axis=1), _HAT_SIGN, out=self._axes_hat)

@@ -24,6 +24,7 @@ Poses older than the history (``history_s``) are dropped and counted.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,7 +33,9 @@ from drones.config import spec
 from drones.model import GRAVITY
 from drones.rotations import exp_so3, log_so3, matrix_to_quat, quat_to_matrix
 
-__all__ = ["EstimatorConfig", "Estimator"]
+__all__ = ["EstimatorConfig", "Estimator", "Rejected"]
+
+_ALL = slice(None)  # every vehicle, in order
 
 # (9, 3): the vee of the skew part of a row-major 3x3 E, (E[2,1]-E[1,2], E[0,2]-E[2,0],
 # E[1,0]-E[0,1]) / 2, as one product
@@ -63,6 +66,14 @@ class EstimatorConfig:
         gt=0.0, le=10000.0, unit="Hz", doc="rate of the filter's prediction and fusion: every "
         "round(IMU rate / this) IMU samples (at least 1), on their delta angle and velocity "
         "(PX4's EKF2_PREDICT_US)"))
+
+
+@dataclass(frozen=True)
+class Rejected:
+    """Poses :meth:`Estimator.fuse` kept out of the filter."""
+
+    vehicles: np.ndarray  # (K,) vehicle indices
+    distances_m: np.ndarray  # (K,) m from the estimate at the capture time; NaN: not finite
 
 
 class Estimator:
@@ -105,6 +116,7 @@ class Estimator:
         self._rbuf = np.broadcast_to(np.eye(3), (h, n, 3, 3)).copy()
         self._offset = np.zeros((n, 3))
         self._all = np.arange(n)
+        self._all_initialised = False  # every vehicle has had a pose
         self._head = -1
         self._updates = 0
         self._g = np.array([0.0, 0.0, -GRAVITY])
@@ -122,9 +134,8 @@ class Estimator:
 
     def degraded(self, now: float) -> np.ndarray:
         """(N,) bool: no usable motion capture (see the module docstring)."""
-        c = self.config
-        return (~self.initialised) | (now - self.last_capture > c.degraded_after_s) | (
-            self.since_gap < c.recover_samples)
+        c = self.config  # (no pose yet: since_gap is 0, below recover_samples >= 1)
+        return (self.last_capture < now - c.degraded_after_s) | (self.since_gap < c.recover_samples)
 
     def mean_latency(self) -> np.ndarray:
         """Mean latency (arrival - capture) of the fused poses per vehicle, s (NaN if none)."""
@@ -194,33 +205,53 @@ class Estimator:
         positions: np.ndarray,
         quaternions: np.ndarray,
         arrival_times: np.ndarray | None = None,
-    ) -> None:
+        gate_m: float = np.inf,
+    ) -> Rejected | None:
         """Fuse poses that arrived by ``now``: vehicle indices (M,), capture times (M,) s,
         positions (M, 3) m and quaternions (M, 4) xyzw, world frame; ``arrival_times`` (M,) s
-        when each arrived (default ``now``), for the latency statistics."""
+        when each arrived (default ``now``), for the latency statistics.
+
+        A pose that is not finite, or (vehicle not degraded) farther than ``gate_m`` from the
+        estimate at its capture time, is rejected, as EKF2 gates vision innovations: the
+        rejected poses are returned (None if none)."""
         vehicles = np.asarray(vehicles, dtype=int)
         if len(vehicles) == 0:
-            return
+            return None
         arrival = (np.full(len(vehicles), float(now)) if arrival_times is None
                    else np.asarray(arrival_times, dtype=float))
         capture_times = np.asarray(capture_times, dtype=float)
-        positions, quaternions = np.asarray(positions), np.asarray(quaternions)
+        positions, quaternions = np.asarray(positions, float), np.asarray(quaternions, float)
+        rejected: list[tuple[np.ndarray, np.ndarray]] = []
+        # (a sum is finite only if every term is)
+        if not math.isfinite(positions.sum() + quaternions.sum() + capture_times.sum()):
+            finite = (np.isfinite(positions).all(axis=1) & np.isfinite(quaternions).all(axis=1)
+                      & np.isfinite(capture_times))
+            rejected.append((vehicles[~finite], np.full(int((~finite).sum()), np.nan)))
+            vehicles, capture_times, arrival = vehicles[finite], capture_times[finite], arrival[finite]
+            positions, quaternions = positions[finite], quaternions[finite]
         if len(vehicles) > 1 and np.any(capture_times[1:] < capture_times[:-1]):
             order = np.argsort(capture_times, kind="stable")
             vehicles, capture_times = vehicles[order], capture_times[order]
             positions, quaternions, arrival = positions[order], quaternions[order], arrival[order]
-        if len(vehicles) == 1 or np.bincount(vehicles).max() == 1:
-            self._fuse_unique(now, vehicles, capture_times, positions, quaternions, arrival)
-            return
-        # Several poses of one vehicle in one call are fused in capture order, one round each.
-        remaining = np.ones(len(vehicles), dtype=bool)
-        while remaining.any():
-            idx = np.flatnonzero(remaining)
-            _, first = np.unique(vehicles[idx], return_index=True)
-            take = idx[first]
-            remaining[take] = False
-            self._fuse_unique(now, vehicles[take], capture_times[take], positions[take],
-                              quaternions[take], arrival[take])
+        if len(vehicles) == 1 or len(vehicles) and np.bincount(vehicles).max() == 1:
+            rejected.append(self._fuse_unique(now, vehicles, capture_times, positions, quaternions,
+                                              arrival, gate_m))
+        elif len(vehicles):
+            # Several poses of one vehicle in one call are fused in capture order, one round each.
+            remaining = np.ones(len(vehicles), dtype=bool)
+            while remaining.any():
+                idx = np.flatnonzero(remaining)
+                _, first = np.unique(vehicles[idx], return_index=True)
+                take = idx[first]
+                remaining[take] = False
+                rejected.append(self._fuse_unique(now, vehicles[take], capture_times[take],
+                                                  positions[take], quaternions[take], arrival[take],
+                                                  gate_m))
+        rejected = [r for r in rejected if r is not None]
+        if not rejected:
+            return None
+        return Rejected(np.concatenate([r[0] for r in rejected]),
+                        np.concatenate([r[1] for r in rejected]))
 
     def _slots(self, tc):
         """History slots around capture times ``tc`` (a float, or (M,)): newer slot ``k``, older
@@ -229,7 +260,7 @@ class Estimator:
         h, head, times = self._h, self._head, self._times
         if isinstance(tc, float):
             back_f = max((times[head] - tc) / self.filter_dt, 0.0)
-            back = int(np.floor(back_f + 1e-6))
+            back = math.floor(back_f + 1e-6)
             w = min(max(back_f - back, 0.0), 1.0)
             k, k1 = (head - min(back, h - 1)) % h, (head - min(back + 1, h - 1)) % h
             found = bool(back + 1 < h and times[k] >= tc - 1e-9 and times[k1] <= tc + 1e-9
@@ -244,13 +275,14 @@ class Estimator:
             times[k] - times[k1] <= 1.5 * self.filter_dt)
         return k, k1, w, found
 
-    def _gains(self, gap, reset, any_reset: bool, sel):
-        """Per-pose gains (kp, kv, ka, kb, kab) for ``gap`` s since each vehicle's last pose
-        (floats when every pose has the same gap and none resets, else (M, 1))."""
+    def _gains(self, gap, uniform: float | None, reset, sel):
+        """Per-pose gains (kp, kv, ka, kb, kab) for ``gap`` (M,) s since each vehicle's last pose
+        (floats, kab (M, 1), when every pose has the gap ``uniform`` and none resets, else
+        (M, 1)); ``reset`` (M,) bool or None (none)."""
         c = self.config
         wn = c.position_bandwidth_rad_s
-        if not any_reset and (len(gap) == 1 or gap[0] == gap[-1] and (gap == gap[0]).all()):
-            step = min(float(gap[0]), c.max_sample_interval_s)
+        if uniform is not None:
+            step = min(uniform, c.max_sample_interval_s)
             kp, ka = min(2.0 * c.position_zeta * wn * step, 1.0), min(c.attitude_gain_1_s * step, 1.0)
             kv, kb, kab = wn * wn * step, c.gyro_bias_gain_1_s2 * step, c.accel_bias_gain_1_s3 * step
         else:
@@ -262,38 +294,49 @@ class Estimator:
             kab = c.accel_bias_gain_1_s3 * step
         # the accelerometer bias learns once the position filter has settled after a reset
         kab = kab * (self.since_gap[sel] >= c.accel_bias_after_samples)[:, None]
-        if any_reset:
+        if reset is not None:
             r = reset[:, None]
             kp, kv, ka = np.where(r, 1.0, kp), np.where(r, 0.0, kv), np.where(r, 1.0, ka)
             kb, kab = np.where(r, 0.0, kb), np.where(r, 0.0, kab)
             first = ~self.initialised[sel]
             if first.any():
-                self.velocity[np.arange(self.n)[sel][first]] = 0.0
+                self.velocity[self._all[sel][first]] = 0.0
                 kv = np.where(first[:, None], 0.0, kv)
         return kp, kv, ka, kb, kab
 
-    def _fuse_unique(self, now, veh, tc, z_p, z_q, t_arrival) -> None:
+    def _fuse_unique(self, now, veh, tc, z_p, z_q, t_arrival, gate_m):
         c = self.config
         m = len(veh)
         # Every vehicle once and in order (a motion-capture frame): slices instead of indexing.
-        sel = slice(None) if m == self.n and (m == 1 or (veh == self._all).all()) else veh
+        sel = _ALL if m == self.n and (m == 1 or (veh == self._all).all()) else veh
         one_time = m == 1 or tc[0] == tc[-1] and (tc == tc[0]).all()
         k, k1, w, found = self._slots(float(tc[0]) if one_time else tc)
         gap = tc - self.last_capture[sel]
-        fresh = gap > 0.0
-        reset = (~self.initialised[sel]) | (gap > c.degraded_after_s)
-        any_reset = bool(reset.any())
-        # Too old for the history: usable only as a reset (with the velocity to bring it forward).
-        usable = fresh & (found | reset) if any_reset else fresh & found
-        if not usable.all():
-            self.dropped_old[veh[~usable & fresh]] += 1
-            if not usable.any():
-                return
-            sel = veh = veh[usable]
-            tc, z_p, z_q, t_arrival = tc[usable], z_p[usable], z_q[usable], t_arrival[usable]
-            reset, gap = reset[usable], gap[usable]
-            if not one_time:
-                k, k1, w, found = k[usable], k1[usable], w[usable], found[usable]
+        g_lo, g_hi = (float(gap[0]),) * 2 if m == 1 else (float(gap.min()), float(gap.max()))
+        reset = None  # (M,) bool: the pose resets its vehicle's estimate (None: none does)
+        uniform = g_lo if g_lo == g_hi else None  # the gap of every pose, if one
+        if not (one_time and found and g_lo > 0.0 and g_hi <= c.degraded_after_s
+                and self._all_initialised):  # (else the usual pose: found, fresh, no gap)
+            fresh = gap > 0.0
+            reset = (~self.initialised[sel]) | (gap > c.degraded_after_s)
+            if reset.any():
+                uniform = None
+                # Too old for the history: usable only as a reset (with the velocity to bring
+                # it forward).
+                usable = fresh & (found | reset)
+            else:
+                reset = None
+                usable = fresh & found
+            if not usable.all():
+                self.dropped_old[veh[~usable & fresh]] += 1
+                if not usable.any():
+                    return None
+                sel = veh = veh[usable]
+                tc, z_p, z_q, t_arrival = tc[usable], z_p[usable], z_q[usable], t_arrival[usable]
+                gap = gap[usable]
+                reset = None if reset is None else reset[usable]
+                if not one_time:
+                    k, k1, w, found = k[usable], k1[usable], w[usable], found[usable]
         if one_time:
             p_hist = self._pbuf[k, sel] * (1.0 - w) + self._pbuf[k1, sel] * w
             r_hist = self._rbuf[k if w < 0.5 else k1, sel]
@@ -312,31 +355,61 @@ class Estimator:
             found = np.broadcast_to(found, (len(tc),))
             p_then = np.where(found[:, None], p_hist, self.position[sel] - self.velocity[sel] * back)
             r_raw_then = np.where(found[:, None, None], r_hist, self._r_raw[sel])
-        r_then = self._corr[sel] @ r_raw_then
         e_p = z_p - p_then
+        rejected = None
+        if gate_m < np.inf:  # the innovation gate (not while degraded: then the pose resets)
+            far = (e_p * e_p).sum(axis=1) > gate_m * gate_m
+            if far.any():
+                far &= ~self.degraded(now)[sel]
+                if far.any():
+                    rejected = (veh[far], np.sqrt((e_p[far] ** 2).sum(axis=1)))
+                    keep = ~far
+                    if not keep.any():
+                        return rejected
+                    sel = veh = veh[keep]
+                    tc, z_q, t_arrival, e_p = tc[keep], z_q[keep], t_arrival[keep], e_p[keep]
+                    gap, r_raw_then = gap[keep], r_raw_then[keep]
+                    reset = None if reset is None else reset[keep]
+        r_then = self._corr[sel] @ r_raw_then
         # world frame, estimate -> measurement; sin(angle) axis is the angle to 2e-5 below 0.03 rad
         e_mat = quat_to_matrix(z_q) @ np.transpose(r_then, (0, 2, 1))
         e_r = e_mat.reshape(-1, 9) @ _VEE
-        if any_reset or (e_r * e_r).max() > 1e-3 / 3.0:
+        if reset is not None or (e_r * e_r).max() > 1e-3 / 3.0:
             e_r = log_so3(e_mat)
-        kp, kv, ka, kb, kab = self._gains(gap, reset, any_reset, sel)
+        kp, kv, ka, kb, kab = self._gains(gap, uniform, reset, sel)
         dp = kp * e_p
-        self.position[sel] += dp
-        self._offset[sel] += dp
-        self.velocity[sel] += kv * e_p
+        _add(self.position, sel, dp)
+        _add(self._offset, sel, dp)
+        _add(self.velocity, sel, kv * e_p)
         corr = exp_so3(ka * e_r) @ self._corr[sel]
-        self._corr[sel] = corr
-        self._rot[sel] = corr @ self._r_raw[sel]
+        rot = corr @ self._r_raw[sel]
+        if sel is _ALL:
+            self._corr, self._rot = corr, rot
+        else:
+            self._corr[sel], self._rot[sel] = corr, rot
         # body frame: attitude error (gyro bias) and position error (accelerometer bias, the
         # third integrator of the position filter); rows v^T R = (R^T v)^T
-        body = np.matmul(np.stack((e_r, e_p), axis=1), r_then)
-        self.gyro_bias[sel] -= kb * body[:, 0]
-        self.accel_bias[sel] -= kab * body[:, 1]
-        self.initialised[sel] = True
-        counted = self.since_gap[sel] + 1
-        self.since_gap[sel] = np.where(reset, 1, counted) if any_reset else counted
+        body = np.matmul(np.concatenate((e_r, e_p), axis=1).reshape(-1, 2, 3), r_then)
+        _add(self.gyro_bias, sel, -kb * body[:, 0])
+        _add(self.accel_bias, sel, -kab * body[:, 1])
+        if reset is not None:
+            self.since_gap[sel] = np.where(reset, 1, self.since_gap[sel] + 1)
+        else:
+            _add(self.since_gap, sel, 1)
+        if not self._all_initialised:
+            self.initialised[sel] = True
+            self._all_initialised = bool(self.initialised.all())
         self.last_capture[sel] = tc
         lat = t_arrival - tc
-        self.latency_sum[sel] += lat
-        self.latency_count[sel] += 1
+        _add(self.latency_sum, sel, lat)
+        _add(self.latency_count, sel, 1)
         self.last_latency[sel] = lat
+        return rejected
+
+
+def _add(a: np.ndarray, sel, x) -> None:
+    """``a[sel] += x`` in place (a whole-array slice costs no indexing)."""
+    if sel is _ALL:
+        a += x
+    else:
+        a[sel] += x

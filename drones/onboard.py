@@ -42,6 +42,7 @@ stopped (``killed``) and reports a ``vehicle_lost`` event. Vehicles listed in
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -162,6 +163,8 @@ class Onboard:
         self._all_flying = self._any_flying = False
         self._ground_commands = np.zeros((n, 4))
         self._dirty = True  # a command changed modes or targets: position control at the next step
+        self._all = np.arange(n)
+        self._zeros = np.zeros((n, 3))  # a setpoint of no velocity or acceleration (read only)
 
     # --- status ---
     @property
@@ -328,36 +331,40 @@ class Onboard:
 
     def receive_mocap(self, vehicles, capture_times, positions, quaternions,
                       arrival_times=None) -> None:
-        """Motion-capture poses that arrived (fused at the next :meth:`step`); ``arrival_times``
-        (M,) s, when each arrived (between two steps; default now), for the latency statistics.
+        """Motion-capture poses that arrived (fused at the next filter update of :meth:`step`);
+        ``arrival_times`` (M,) s, when each arrived (between two steps; default now), for the
+        latency statistics.
 
-        A pose that is not finite, or (estimator healthy) farther than ``mocap_gate_m`` from the
-        estimate brought back to its capture time, is rejected, as PX4's EKF2 gates vision
-        innovations; the first rejection of a run is reported (``mocap_rejected``). Rejected long
-        enough, the estimator degrades, and the next pose resets it.
+        At fusion a pose that is not finite, or (vehicle not degraded) farther than
+        ``mocap_gate_m`` from the estimate at its capture time, is rejected, as PX4's EKF2 gates
+        vision innovations; the first rejection of a run of them is reported
+        (``mocap_rejected``). Rejected long enough, the estimator degrades, and the next pose
+        resets it.
         """
-        if len(vehicles):
-            v, tc = np.asarray(vehicles, dtype=int), np.asarray(capture_times, float)
-            ta = (np.full(len(v), self.time) if arrival_times is None
-                  else np.asarray(arrival_times, float))
-            p, q = np.asarray(positions, float), np.asarray(quaternions, float)
-            est = self.estimator
-            finite = np.isfinite(p).all(axis=1) & np.isfinite(q).all(axis=1) & np.isfinite(tc)
-            with np.errstate(invalid="ignore"):
-                then = est.position[v] - est.velocity[v] * (est.time - tc)[:, None]
-                far = np.linalg.norm(p - then, axis=1) > self.config.mocap_gate_m
-            ok = finite & ~(far & ~est.degraded(self.time)[v])
-            if not ok.all():
-                for k in np.flatnonzero(~ok):
-                    i = int(v[k])
-                    if not self._rejecting[i]:
-                        self._event(i, "mocap_rejected", "pose not finite" if not finite[k] else
-                                    f"pose {np.linalg.norm(p[k] - then[k]):.2f} m from the estimate")
-                    self._rejecting[i] = True
-                v, tc, p, q, ta = v[ok], tc[ok], p[ok], q[ok], ta[ok]
-            self._rejecting[v] = False
-            if len(v):
-                self._pending.append((v, tc, p, q, ta))
+        if not len(vehicles):
+            return
+        v = np.asarray(vehicles, dtype=int)
+        ta = (np.full(len(v), self.time) if arrival_times is None
+              else np.asarray(arrival_times, float))
+        self._pending.append((v, np.asarray(capture_times, float), np.asarray(positions, float),
+                              np.asarray(quaternions, float), ta))
+
+    def _fuse_pending(self, now: float) -> None:
+        """Fuse the poses that arrived since the last filter update; report rejections."""
+        pend, self._pending = self._pending, []
+        est = self.estimator
+        joined = pend[0] if len(pend) == 1 else [np.concatenate([p[j] for p in pend]) for j in range(5)]
+        rejected = est.fuse(now, *joined, gate_m=self.config.mocap_gate_m)
+        was = None if rejected is None else self._rejecting[rejected.vehicles]
+        self._rejecting[joined[0]] = False
+        if rejected is not None:
+            seen = set()
+            for i, d, before in zip(rejected.vehicles.tolist(), rejected.distances_m.tolist(), was):
+                if not before and i not in seen:
+                    self._event(i, "mocap_rejected", "pose not finite" if math.isnan(d) else
+                                f"pose {d:.2f} m from the estimate")
+                seen.add(i)
+            self._rejecting[rejected.vehicles] = True
 
     # --- the loop ---
     def step(self, now: float, gyro: np.ndarray, accel: np.ndarray) -> np.ndarray:
@@ -381,11 +388,7 @@ class Onboard:
                                          est.rotation, est.accel_mean, est.position[:, 2],
                                          est.velocity[:, 2], _FLYING[self.mode])
             if self._pending:
-                pend, self._pending = self._pending, []
-                if len(pend) == 1:
-                    est.fuse(now, *pend[0])
-                else:
-                    est.fuse(now, *(np.concatenate([p[j] for p in pend]) for j in range(5)))
+                self._fuse_pending(now)
             self._modes(now, est.filter_dt)
             self._position_control(est.filter_dt)
         elif self._dirty:  # a command since the last update: new targets now, no integration
@@ -413,8 +416,8 @@ class Onboard:
         # Modes present (absent ones cost no numpy call), refreshed after a block changes modes.
         count = np.bincount(mode, minlength=len(MODE_NAMES)).tolist()
         # Failure detector: tilted beyond the limit while flying -> flight termination.
-        if any(count[m] for m in _FLYING_MODES):
-            r22 = est.rotation[:, 2, 2]  # cosine of the tilt
+        r22 = est.rotation[:, 2, 2]  # cosine of the tilt
+        if any(count[m] for m in _FLYING_MODES) and r22.min() < self._cos_fail:
             fallen = _FLYING[mode] & (r22 < self._cos_fail)
             for i in np.flatnonzero(fallen):
                 mode[i] = Mode.KILLED
@@ -461,12 +464,16 @@ class Onboard:
             count = np.bincount(mode, minlength=len(MODE_NAMES)).tolist()
         # Setpoints: fresh ones take an unlatched hold to offboard; stale ones end offboard.
         if count[Mode.HOLD] or count[Mode.OFFBOARD]:
-            fresh = now - self.sp_time <= c.setpoint_timeout_s
+            fresh = self.sp_time >= now - c.setpoint_timeout_s
             if count[Mode.HOLD]:
                 go = (mode == Mode.HOLD) & ~self.hold_latched & fresh
                 mode[go] = Mode.OFFBOARD
-            stale = ~fresh if count[Mode.OFFBOARD] == self.n else (mode == Mode.OFFBOARD) & ~fresh
-            if stale.any():
+            stale = None
+            if count[Mode.OFFBOARD] != self.n:
+                stale = (mode == Mode.OFFBOARD) & ~fresh
+            elif not fresh.all():
+                stale = ~fresh
+            if stale is not None and stale.any():
                 self._hold_here(stale)
                 mode[stale] = Mode.HOLD
                 for i in np.flatnonzero(stale):
@@ -486,52 +493,55 @@ class Onboard:
         the commands of the others (idle speed when armed on the ground, else 0)."""
         self._dirty = False
         mode = self.mode
-        flying = _FLYING[mode]
-        self._all_flying = bool(flying.all())
-        self._any_flying = self._all_flying or bool(flying.any())
-        self._flying = flying
+        count = np.bincount(mode, minlength=len(MODE_NAMES)).tolist()
+        flying_count = sum(count[m] for m in _FLYING_MODES)
+        self._all_flying = flying_count == self.n
+        self._any_flying = flying_count > 0
+        flying = self._flying = _FLYING[mode]
         if not self._all_flying:
             self._ground_commands = np.zeros((self.n, 4))
             self._ground_commands[mode == Mode.IDLE] = self._idle
             if not self._any_flying:
                 self.controller.reset_integral()
                 return
-        self._thrusts(mode, flying, dt)
+        self._thrusts(mode, count, flying, dt)
 
-    def _thrusts(self, mode: np.ndarray, flying: np.ndarray, dt: float) -> None:
+    def _thrusts(self, mode: np.ndarray, count: list[int], flying: np.ndarray, dt: float) -> None:
         est = self.estimator
-        all_off = bool((mode == Mode.OFFBOARD).all())
-        if all_off:  # the steady state of a formation flight: every vehicle on its setpoints
+        weight = None
+        if count[Mode.OFFBOARD] == self.n:  # a formation flight's steady state: all on setpoints
             p_d, v_d, a_d, yaw_d = self.sp_position, self.sp_velocity, self.sp_acceleration, self.sp_yaw
-            weight = None
+            integrate = flying
+        elif count[Mode.HOLD] + count[Mode.FAILSAFE_HOLD] == self.n:  # all holding a point
+            p_d, v_d, a_d, yaw_d = self.hold_point, self._zeros, self._zeros, self.hold_yaw
             integrate = flying
         else:
             p_d = self.hold_point.copy()
             v_d = np.zeros((self.n, 3))
             a_d = np.zeros((self.n, 3))
             yaw_d = self.hold_yaw.copy()
-            weight = None
-            off = mode == Mode.OFFBOARD
-            if off.any():
+            if count[Mode.OFFBOARD]:
+                off = mode == Mode.OFFBOARD
                 p_d[off] = self.sp_position[off]
                 v_d[off] = self.sp_velocity[off]
                 a_d[off] = self.sp_acceleration[off]
                 yaw_d[off] = self.sp_yaw[off]
-            tk = mode == Mode.TAKEOFF
-            if tk.any():
+            integrate = flying
+            if count[Mode.TAKEOFF]:
+                tk = mode == Mode.TAKEOFF
                 p_d[tk, :2] = self.takeoff_target[tk, :2]
                 p_d[tk, 2] = self.takeoff_ref_z[tk]
                 v_d[tk, 2] = self.takeoff_ref_v[tk]
                 a_d[tk, 2] = self.takeoff_ref_a[tk]
-            landing = _LANDING[mode]
-            if landing.any():
+                # Integrators hold while the take-off reference moves (as PX4's during its ramp)
+                # and run once it sits on the target: a heavy vehicle still reaches its altitude.
+                integrate = integrate & ~(tk & (self.takeoff_ref_z < self.takeoff_target[:, 2]))
+            if count[Mode.LAND] or count[Mode.FAILSAFE_LAND]:
+                landing = _LANDING[mode]
                 v_d[landing, 2] = -self.config.land_speed_m_s
                 weight = np.ones((self.n, 3))
                 weight[landing, 2] = 0.0
-            # Integrators hold while the take-off reference moves (as PX4's during its ramp) and
-            # run once it sits on the target: a heavy vehicle still reaches its altitude.
-            climbing = tk & (self.takeoff_ref_z < self.takeoff_target[:, 2])
-            integrate = flying & ~landing & ~climbing
+                integrate = integrate & ~landing
             self.controller.reset_integral(~flying)
         self.controller.position_control(est.position, est.velocity, est.rotation, p_d, v_d, a_d,
                                          yaw_d, dt, integrate, weight)
