@@ -43,9 +43,13 @@ from drones.motors import mixer
 
 __all__ = ["ControllerConfig", "Controller", "load_controller"]
 
-# Columns of (z, h, 0) and signs giving the rows of [hat(z); hat(h)], hat(a) b = a x b.
-_HAT_INDEX = np.array([[6, 2, 1], [2, 6, 0], [1, 0, 6], [6, 5, 4], [5, 6, 3], [4, 3, 6]])
-_HAT_SIGN = np.array([[1.0, -1.0, 1.0], [1.0, 1.0, -1.0], [-1.0, 1.0, 1.0]] * 2)
+# The held attitude setpoint in the body frame is kept as (zx, zy, hx, hy, zz, hz, 0, 0) per
+# vehicle (thrust axis z, heading h): viewed as complex numbers, zx + i zy, hx + i hy, zz + i hz.
+_AXES_ORDER = np.array([0, 1, 3, 4, 2, 5])  # from (zx, zy, zz, hx, hy, hz)
+# Columns of the axes and signs giving, in their order, the rows of the cross-product matrices
+# (hat(a) b = a x b) of z and h.
+_HAT_INDEX = np.array([[6, 4, 1], [4, 6, 0], [6, 5, 3], [5, 6, 2], [1, 0, 6], [3, 2, 6]])
+_HAT_SIGN = np.array([[1.0, -1.0, 1.0], [1.0, 1.0, -1.0]] * 2 + [[-1.0, 1.0, 1.0]] * 2)
 _YZX = np.array([1, 2, 0])
 _ZXY = np.array([2, 0, 1])
 
@@ -117,7 +121,7 @@ class Controller:
         self.kW = J * 2.0 * azeta * awn  # N m / (rad/s)
         self.J = J
         self._half_yaw_w = 0.5 * self._yaw_w
-        self._kR_e = self.kR * np.array([1.0, 1.0, 2.0])  # the yaw error's factor 2 (see below)
+        self._kR_e = self.kR * np.array([1.0, 1.0, -1.0])  # the yaw error's sign (see below)
         # w x (J w) for a diagonal J: (Jz - Jy) wy wz, (Jx - Jz) wz wx, (Jy - Jx) wx wy
         self._j_gyro = J[[2, 0, 1]] - J[[1, 2, 0]]
         self.tan_tilt = float(np.tan(np.radians(c.max_tilt_deg)))
@@ -139,12 +143,12 @@ class Controller:
         # in the body frame of the attitude it was computed at, with their cross-product
         # matrices (N, 6, 3) (column 6 of the buffer stays 0) to carry them to the present.
         self._thrust = np.zeros(n)
-        self._axes = np.zeros((n, 7))
-        self._axes[:, 2] = self._axes[:, 3] = 1.0  # level, heading along body x
+        self._axes = np.zeros((n, 8))
+        self._axes[:, 4] = self._axes[:, 2] = 1.0  # level, heading along body x
         self._axes_hat = self._axes.take(_HAT_INDEX, axis=1) * _HAT_SIGN
         self._world_axes = np.zeros((n, 2, 3))  # thrust axis and heading, world frame
         self._yaw_axis = np.zeros((n, 3))
-        self._u_now = np.zeros((n, 6))
+        self._u_now = np.zeros((n, 8))
         self._du = np.zeros((n, 6, 1))
         self._e = np.zeros((n, 3))
         self._wrench = np.zeros((n, 4))
@@ -152,26 +156,34 @@ class Controller:
         self.last_collective = self._wrench[:, 0]
 
     def _attitude_error(self, u: np.ndarray) -> np.ndarray:
-        """Body-frame attitude error (N, 3), rad-like, yaw part times 1/2 (the 2 is in the yaw
+        """Body-frame attitude error (N, 3), rad-like, yaw part times -1/2 (the -2 is in the yaw
         gain): ``2 sign(w) v`` of the error quaternion from the present attitude to the desired
-        one, ``u`` (N, 6) = thrust axis and heading (normal to it, any length) in the present
-        body frame, with the yaw part weighted down as PX4 does (see the module docstring)."""
-        zx, zy, zz = u[:, 0], u[:, 1], u[:, 2]
-        hx, hy, hz = u[:, 3], u[:, 4], u[:, 5]
+        one, ``u`` (N, 8) = the axes (see ``_AXES_ORDER``) of the thrust axis and the heading
+        (normal to it, any length) in the present body frame, with the yaw part weighted down
+        as PX4 does (see the module docstring). In complex numbers (z = zx + i zy, h = hx + i hy):
+        one operation does the work of two real ones."""
+        uc = u.view(np.complex128)
+        z, h = uc[:, 0], uc[:, 1]
+        zz, hz = u[:, 4], u[:, 5]
         c = np.maximum(zz, -1.0 + 1e-9)  # cosine of the tilt error
         opc = c + 1.0
-        # The heading after the tilt: rotate head by the inverse tilt (axis (zy, -zx, 0) x sin).
-        kh = (zy * hx - zx * hy) / opc
-        half = np.arctan2(hy * c - zy * hz - zx * kh, hx * c - zx * hz + zy * kh)
-        half *= self._half_yaw_w
-        sz, cz = np.sin(half), np.cos(half)
-        # tilt quaternion (body frame): vector (z x zd) / (2 cos(a/2)) = (-zy, zx, 0) / (2 tw)
-        tw = np.sqrt(opc * 0.5)
-        ss, cs = sz / tw, cz / tw
+        # The heading after the tilt (rotated by the inverse tilt, axis (zy, -zx, 0) x sin):
+        # x + i y = c h - z (hz + i kh), kh = (zy hx - zx hy) / (1 + c) = -Im(conj(z) h) / (1 + c)
+        k = (z.conj() * h).imag / opc * -1j
+        k += hz
+        heading = c * h
+        heading -= z * k
+        half = np.arctan2(heading.imag, heading.real)
+        half *= -self._half_yaw_w
+        # tilt quaternion (body frame): vector (z x zd) / (2 cos(a/2)) = (-zy, zx, 0) / (2 tw);
+        # with the yaw half-angle a: (e0 + i e1) = i exp(-i a) z / tw, e2 = 2 tw sin(a)
+        rot = np.exp(half * 1j)
+        rot /= np.sqrt(opc * 0.5)  # exp(-i a) / tw
+        ez = rot * z
         e = self._e
-        np.subtract(ss * zx, cs * zy, out=e[:, 0])
-        np.add(cs * zx, ss * zy, out=e[:, 1])
-        np.multiply(tw, sz, out=e[:, 2])
+        np.negative(ez.imag, out=e[:, 0])
+        np.copyto(e[:, 1], ez.real)
+        np.multiply(rot.imag, opc, out=e[:, 2])  # -sin(a) / tw * 2 tw^2 = -2 tw sin(a)
         return e
 
     def reset_integral(self, mask: np.ndarray | None = None) -> None:
@@ -271,7 +283,7 @@ class Controller:
         sy = np.sin(sp_yaw, out=yaw_axis[:, 1])
         np.subtract(yaw_axis, b3d * (b3d[:, 0] * cy + b3d[:, 1] * sy)[:, None], out=world[:, 1])
         # in the body frame: rows (R^T b3d)^T = b3d^T R, and their cross-product matrices
-        self._axes[:, :6] = np.matmul(world, rotation).reshape(self.n, 6)
+        self._axes[:, :6] = np.matmul(world, rotation).reshape(self.n, 6).take(_AXES_ORDER, axis=1)
         np.multiply(self._axes.take(_HAT_INDEX, axis=1), _HAT_SIGN, out=self._axes_hat)
 
     def attitude_control(self, rates: np.ndarray, delta_angle: np.ndarray | None) -> np.ndarray:
@@ -286,14 +298,14 @@ class Controller:
         return self._mixer.speeds(self._attitude_wrench(rates, delta_angle))
 
     def _attitude_wrench(self, rates: np.ndarray, delta_angle: np.ndarray | None) -> np.ndarray:
-        axes = self._axes[:, :6]
         if delta_angle is None:
-            u = axes
+            u = self._axes
         else:  # the setpoint axes in the present body frame: u - d x u = u + hat(u) d
             np.matmul(self._axes_hat, delta_angle[:, :, None], out=self._du)
-            u = np.add(axes, self._du[:, :, 0], out=self._u_now)
+            u = self._u_now
+            np.add(self._axes[:, :6], self._du[:, :, 0], out=u[:, :6])
         wrench = self._wrench
-        collective = np.multiply(self._thrust, u[:, 2], out=wrench[:, 0])
+        collective = np.multiply(self._thrust, u[:, 4], out=wrench[:, 0])
         np.minimum(collective, self.f_max, out=collective)
         np.maximum(collective, self.f_min, out=collective)
         torque = np.multiply(rates.take(_YZX, axis=1), rates.take(_ZXY, axis=1), out=wrench[:, 1:])

@@ -36,6 +36,10 @@ from drones.rotations import exp_so3, log_so3, matrix_to_quat, quat_to_matrix
 __all__ = ["EstimatorConfig", "Estimator", "Rejected"]
 
 _ALL = slice(None)  # every vehicle, in order
+# (3, 9): the row-major cross-product matrix of a vector v, hat(v) = (v @ _HAT).reshape(3, 3)
+_HAT = np.zeros((3, 9))
+for _k, _s, _i in ((1, -1.0, 2), (2, 1.0, 1), (3, 1.0, 2), (5, -1.0, 0), (6, -1.0, 1), (7, 1.0, 0)):
+    _HAT[_i, _k] = _s
 
 # (9, 3): the vee of the skew part of a row-major 3x3 E, (E[2,1]-E[1,2], E[0,2]-E[2,0],
 # E[1,0]-E[0,1]) / 2, as one product
@@ -89,8 +93,10 @@ class Estimator:
         self._r_raw = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()  # gyro-integrated attitude
         self._corr = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()  # world-frame correction
         self._rot = self._corr @ self._r_raw  # their product, kept current (read every step)
-        self.gyro_bias = np.zeros((n, 3))
-        self.accel_bias = np.zeros((n, 3))  # body frame, m/s^2
+        self._biases = np.zeros((n, 2, 3))  # both biases, updated together at fusion
+        self.gyro_bias = self._biases[:, 0]  # body frame, rad/s (a view)
+        self.accel_bias = self._biases[:, 1]  # body frame, m/s^2 (a view)
+        self._bias_learning = False  # every vehicle's accelerometer bias learns (after resets)
         self.rates = np.zeros((n, 3))  # the latest IMU sample's, bias removed; rad/s body
         # Multi-rate (PX4's EKF2): IMU samples are summed into a delta angle and a delta
         # velocity, the filter predicts every ``every`` samples on their sums (``filter_dt``).
@@ -117,6 +123,7 @@ class Estimator:
         self._offset = np.zeros((n, 3))
         self._all = np.arange(n)
         self._all_initialised = False  # every vehicle has had a pose
+        self._fusions = 0  # fusions with the small-angle correction
         self._head = -1
         self._updates = 0
         self._g = np.array([0.0, 0.0, -GRAVITY])
@@ -259,12 +266,13 @@ class Estimator:
         history is on the uniform filter grid; the position is interpolated between them)."""
         h, head, times = self._h, self._head, self._times
         if isinstance(tc, float):
-            back_f = max((times[head] - tc) / self.filter_dt, 0.0)
+            back_f = max((times.item(head) - tc) / self.filter_dt, 0.0)
             back = math.floor(back_f + 1e-6)
             w = min(max(back_f - back, 0.0), 1.0)
             k, k1 = (head - min(back, h - 1)) % h, (head - min(back + 1, h - 1)) % h
-            found = bool(back + 1 < h and times[k] >= tc - 1e-9 and times[k1] <= tc + 1e-9
-                         and times[k] - times[k1] <= 1.5 * self.filter_dt)
+            t_k, t_k1 = times.item(k), times.item(k1)
+            found = (back + 1 < h and t_k >= tc - 1e-9 and t_k1 <= tc + 1e-9
+                     and t_k - t_k1 <= 1.5 * self.filter_dt)
             return k, k1, w, found
         back_f = np.maximum((times[head] - tc) * (1.0 / self.filter_dt), 0.0)
         back = np.floor(back_f + 1e-6).astype(int)
@@ -293,7 +301,8 @@ class Estimator:
             kb = c.gyro_bias_gain_1_s2 * step
             kab = c.accel_bias_gain_1_s3 * step
         # the accelerometer bias learns once the position filter has settled after a reset
-        kab = kab * (self.since_gap[sel] >= c.accel_bias_after_samples)[:, None]
+        if uniform is None or not self._bias_learning:
+            kab = kab * (self.since_gap[sel] >= c.accel_bias_after_samples)[:, None]
         if reset is not None:
             r = reset[:, None]
             kp, kv, ka = np.where(r, 1.0, kp), np.where(r, 0.0, kv), np.where(r, 1.0, ka)
@@ -358,9 +367,9 @@ class Estimator:
         e_p = z_p - p_then
         rejected = None
         if gate_m < np.inf:  # the innovation gate (not while degraded: then the pose resets)
-            far = (e_p * e_p).sum(axis=1) > gate_m * gate_m
-            if far.any():
-                far &= ~self.degraded(now)[sel]
+            d2 = (e_p * e_p).sum(axis=1)
+            if d2.max() > gate_m * gate_m:
+                far = (d2 > gate_m * gate_m) & ~self.degraded(now)[sel]
                 if far.any():
                     rejected = (veh[far], np.sqrt((e_p[far] ** 2).sum(axis=1)))
                     keep = ~far
@@ -374,14 +383,25 @@ class Estimator:
         # world frame, estimate -> measurement; sin(angle) axis is the angle to 2e-5 below 0.03 rad
         e_mat = quat_to_matrix(z_q) @ np.transpose(r_then, (0, 2, 1))
         e_r = e_mat.reshape(-1, 9) @ _VEE
-        if reset is not None or (e_r * e_r).max() > 1e-3 / 3.0:
+        e_max2 = float((e_r * e_r).max())  # largest squared component
+        if reset is not None or e_max2 > 1e-3 / 3.0:
             e_r = log_so3(e_mat)
         kp, kv, ka, kb, kab = self._gains(gap, uniform, reset, sel)
         dp = kp * e_p
         _add(self.position, sel, dp)
         _add(self._offset, sel, dp)
         _add(self.velocity, sel, kv * e_p)
-        corr = exp_so3(ka * e_r) @ self._corr[sel]
+        turn = ka * e_r
+        corr = self._corr[sel]
+        if uniform is not None and ka * ka * e_max2 < 1e-4 / 3.0:
+            # below 0.01 rad: exp(K) = I + K + K^2 / 2 to 2e-7, re-orthonormalised now and then
+            k_turn = (turn @ _HAT).reshape(-1, 3, 3)
+            corr = corr + (k_turn + 0.5 * (k_turn @ k_turn)) @ corr
+            self._fusions += 1
+            if self._fusions % 64 == 0:
+                corr = quat_to_matrix(matrix_to_quat(corr))
+        else:
+            corr = exp_so3(turn) @ corr
         rot = corr @ self._r_raw[sel]
         if sel is _ALL:
             self._corr, self._rot = corr, rot
@@ -390,12 +410,19 @@ class Estimator:
         # body frame: attitude error (gyro bias) and position error (accelerometer bias, the
         # third integrator of the position filter); rows v^T R = (R^T v)^T
         body = np.matmul(np.concatenate((e_r, e_p), axis=1).reshape(-1, 2, 3), r_then)
-        _add(self.gyro_bias, sel, -kb * body[:, 0])
-        _add(self.accel_bias, sel, -kab * body[:, 1])
+        if isinstance(kab, float):
+            gains = np.array([[-kb], [-kab]])
+        else:
+            gains = np.empty((len(e_r), 2, 1))
+            gains[:, 0], gains[:, 1] = -kb, -kab
+        _add(self._biases, sel, body * gains)
         if reset is not None:
             self.since_gap[sel] = np.where(reset, 1, self.since_gap[sel] + 1)
+            self._bias_learning = False
         else:
             _add(self.since_gap, sel, 1)
+            if not self._bias_learning:
+                self._bias_learning = bool(self.since_gap.min() >= c.accel_bias_after_samples)
         if not self._all_initialised:
             self.initialised[sel] = True
             self._all_initialised = bool(self.initialised.all())

@@ -21,9 +21,9 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _quadratic_form() -> np.ndarray:
-    """(16, 9): the rotation matrix (row-major) of a unit quaternion q (xyzw) is
-    ``(q q^T).ravel() @ _QQ``, each entry a quadratic form in q (one matrix product, not
-    twenty small array operations)."""
+    """(16, 10): the rotation matrix (row-major) of a unit quaternion q (xyzw) is
+    ``(q q^T).ravel() @ _QQ[:, :9]``, each entry a quadratic form in q (one matrix product, not
+    twenty small array operations); column 9 gives |q|^2."""
     x, y, z, w = range(4)
     terms = {  # entry of R: [(coefficient, i, j)] for q_i q_j
         (0, 0): [(1, w, w), (1, x, x), (-1, y, y), (-1, z, z)],
@@ -34,10 +34,11 @@ def _quadratic_form() -> np.ndarray:
         (2, 1): [(2, y, z), (2, w, x)],
         (2, 2): [(1, w, w), (-1, x, x), (-1, y, y), (1, z, z)],
     }
-    m = np.zeros((16, 9))
+    m = np.zeros((16, 10))  # column 9: |q|^2, to normalise with
     for (r, c), ts in terms.items():
         for k, i, j in ts:
             m[4 * i + j, 3 * r + c] += k
+    m[[0, 5, 10, 15], 9] = 1.0
     return m
 
 
@@ -48,11 +49,10 @@ def quat_to_matrix(q: np.ndarray, normalise: bool = True) -> np.ndarray:
     """Rotation matrices (N, 3, 3) of quaternions ``q`` (N, 4) xyzw (normalised here unless
     ``normalise`` is False, for quaternions known to be unit, e.g. from PyBullet)."""
     n = len(q)
-    qq = (q[:, :, None] * q[:, None, :]).reshape(n, 16)
-    r = qq @ _QQ
+    r = (q[:, :, None] * q[:, None, :]).reshape(n, 16) @ _QQ
     if normalise:  # R of a non-unit q is |q|^2 times the rotation
-        r /= (qq[:, 0] + qq[:, 5] + qq[:, 10] + qq[:, 15])[:, None]
-    return r.reshape(n, 3, 3)
+        return (r[:, :9] / r[:, 9:]).reshape(n, 3, 3)
+    return r[:, :9].reshape(n, 3, 3)
 
 
 def matrix_to_quat(r: np.ndarray) -> np.ndarray:
@@ -103,17 +103,19 @@ def exp_so3(phi: np.ndarray) -> np.ndarray:
     quaternion (sin(t/2) phi / t, cos(t/2)), t = |phi|."""
     n = len(phi)
     t2 = (phi * phi).sum(axis=1)
+    if (t2.item() if n == 1 else t2.max()) < 0.01:
+        # |phi| < 0.1 rad (an IMU step): the quaternion (tan(t/2) phi / t, 1), normalised in
+        # quat_to_matrix, tan(t/2) / t to t^4: angle error below 2e-9 rad
+        q = np.empty((n, 4))
+        q[:, 3] = 1.0
+        np.multiply(phi, ((t2 * (1.0 / 240.0) + (1.0 / 24.0)) * t2 + 0.5)[:, None], out=q[:, :3])
+        return quat_to_matrix(q)
     q = np.empty((n, 4))
-    if t2.max() < 0.01:
-        # |phi| < 0.1 rad (an IMU step): series of sin(t/2)/t and cos(t/2), error below 3e-12
-        q[:, 3] = 1.0 - t2 * (0.125 - t2 * (1.0 / 384.0))
-        s = 0.5 - t2 * (1.0 / 48.0 - t2 * (1.0 / 3840.0))
-    else:
-        th = np.sqrt(t2)
-        small = th < 1e-6
-        half = 0.5 * th
-        q[:, 3] = np.cos(half)
-        s = np.where(small, 0.5 - t2 / 48.0, np.sin(half) / np.where(small, 1.0, th))
+    th = np.sqrt(t2)
+    small = th < 1e-6
+    half = 0.5 * th
+    q[:, 3] = np.cos(half)
+    s = np.where(small, 0.5 - t2 / 48.0, np.sin(half) / np.where(small, 1.0, th))
     np.multiply(phi, s[:, None], out=q[:, :3])
     return quat_to_matrix(q, normalise=False)
 
