@@ -144,3 +144,29 @@ def test_yaw_step_of_pi_settles_within_1_5_s():
           f"{max(drift) * 1000:.0f} mm")
     assert settled < 1.5
     assert max(drift) < 0.05
+
+
+def test_attitude_control_turns_the_held_setpoint_by_the_delta_angle():
+    """The position control runs at the filter's rate and holds its attitude setpoint; the
+    attitude control at every step carries it to the present attitude with the delta angle
+    turned since (EKF2's output predictor): to second order in the angle the same torques as a
+    setpoint recomputed at the present attitude, ten times closer than the held one unturned."""
+    rng = np.random.default_rng(5)
+    n = 50
+    c = Controller(MODEL, n, load_controller("px4_250"))
+    R = exp_so3(rng.normal(0, 0.3, (n, 3)))
+    w = rng.normal(0, 1.0, (n, 3))
+    d = rng.normal(0, 0.004, (n, 3))  # a 240 Hz step at about 1 rad/s
+    args = (rng.normal(0, 0.2, (n, 3)), rng.normal(0, 0.2, (n, 3)))
+    sp = (np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3)), rng.uniform(-3, 3, n), 0.0,
+          np.zeros(n, dtype=bool))
+    c.position_control(*args, R @ exp_so3(d), *sp)
+    exact = c.attitude_control(w, None)
+    c.position_control(*args, R, *sp)
+    turned = c.attitude_control(w, d)
+    held = c.attitude_control(w, None)
+    err_turned = np.abs(turned - exact).max()
+    err_held = np.abs(held - exact).max()
+    print(f"rotor thrust error: turned {err_turned * 1e3:.3f} mN, held {err_held * 1e3:.1f} mN")
+    assert err_turned < 0.1 * err_held
+    assert err_turned < 2e-3 * MODEL.weight_n / 4

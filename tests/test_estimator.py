@@ -6,6 +6,7 @@ import numpy as np
 
 from drones.estimator import Estimator, EstimatorConfig
 from drones.model import GRAVITY
+from drones.rotations import quat_from_yaw
 
 DT = 1 / 240
 
@@ -117,3 +118,71 @@ def test_accelerometer_bias_is_learned_and_a_3s_blackout_drifts_centimetres_not_
           f"state, {drift[0.0] * 100:.0f} cm without")
     assert drift[30.0] < 0.03
     assert drift[0.0] > 0.5
+
+
+def test_filter_predicts_at_its_rate_on_the_summed_imu_samples():
+    """PX4's EKF2 structure: the IMU samples are summed, the filter predicts every
+    round(240 / 120) = 2nd sample on their sums. A constant yaw rate and a constant body-frame
+    acceleration are integrated as exactly as sample by sample (taking only the last sample of
+    each pair would turn half as far)."""
+    est = Estimator(1, DT)
+    assert est.every == 2 and est.filter_dt == 2 * DT
+    rate, acc = 1.5, 0.8  # rad/s about z, m/s^2 along body x
+    gyro = np.array([[0.0, 0.0, rate]])
+    accel = np.array([[acc, 0.0, GRAVITY]])
+    updates = [est.predict(k * DT, gyro, accel) for k in range(1, 241)]
+    assert updates == [False, True] * 120
+    yaw = np.arctan2(est.rotation[0, 1, 0], est.rotation[0, 0, 0])
+    assert abs(yaw - rate * 1.0) < 1e-9
+    # the body x axis turns: v = (a / w) (sin wt, 1 - cos wt), p its integral
+    v = acc / rate * np.array([np.sin(rate), 1.0 - np.cos(rate), 0.0])
+    p = acc / rate * np.array([1.0 / rate - np.cos(rate) / rate, 1.0 - np.sin(rate) / rate, 0.0])
+    assert np.abs(est.velocity[0] - v).max() < 2e-5
+    assert np.abs(est.position[0] - p).max() < 2e-5
+
+
+def test_a_whole_frame_fuses_as_each_pose_alone():
+    """The fast path of a motion-capture frame (every vehicle in order: slices, one history
+    look-up) and the general one (index arrays) give the same estimates, also when the
+    capture times differ between vehicles."""
+    rng = np.random.default_rng(7)
+    n = 5
+    for same_time in (True, False):
+        ests = [Estimator(n, DT), Estimator(n, DT)]
+        vel = rng.normal(0, 0.5, (n, 3))
+        for est in ests:
+            _fly(est, 0.0, 1.0, vel)
+        t = 1.0 + DT * 2
+        for est in ests:
+            est.predict(t - DT, np.zeros((n, 3)), np.tile([0, 0, GRAVITY], (n, 1)))
+            est.predict(t, np.zeros((n, 3)), np.tile([0, 0, GRAVITY], (n, 1)))
+        # (increasing with the index: the frame stays in vehicle order, no sort)
+        tc = np.full(n, t - 0.01) if same_time else t - np.sort(rng.uniform(0.001, 0.015, n))[::-1]
+        z = vel * tc[:, None] + rng.normal(0, 0.003, (n, 3))
+        q = quat_from_yaw(rng.normal(0, 0.01, n))
+        ests[0].fuse(t, np.arange(n), tc, z, q)
+        for i in rng.permutation(n):
+            ests[1].fuse(t, np.array([i]), tc[i:i + 1], z[i:i + 1], q[i:i + 1])
+        a, b = ests
+        for name in ("position", "velocity", "rotation", "gyro_bias", "accel_bias", "latency_sum"):
+            # (1e-9: the small-angle attitude correction of a single pose is exact to 2e-10)
+            assert np.allclose(getattr(a, name), getattr(b, name), rtol=0, atol=1e-9), name
+        assert (a.since_gap == b.since_gap).all()
+
+
+def test_the_innovation_gate_rejects_far_and_non_finite_poses_at_fusion():
+    est = Estimator(2, DT)
+    vel = np.zeros((2, 3))
+    _fly(est, 0.0, 1.0, vel)
+    before = est.position.copy()
+    t = 1.0
+    z = np.array([[0.5, 0.0, 0.0], [np.nan, 0.0, 0.0]])
+    rejected = est.fuse(t, np.arange(2), np.full(2, t - 0.01), z,
+                        np.tile([0.0, 0.0, 0.0, 1.0], (2, 1)), gate_m=0.3)
+    assert sorted(rejected.vehicles.tolist()) == [0, 1]
+    d = dict(zip(rejected.vehicles.tolist(), rejected.distances_m.tolist()))
+    assert abs(d[0] - 0.5) < 0.01 and np.isnan(d[1])
+    assert np.array_equal(est.position, before)  # neither touched the estimate
+    # without the gate the far pose is fused
+    assert est.fuse(t, np.array([0]), np.array([t - 0.005]), z[:1], np.array([[0.0, 0, 0, 1]])) is None
+    assert est.position[0, 0] > before[0, 0] + 0.05
