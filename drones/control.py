@@ -27,8 +27,12 @@ clamped and only runs where the caller says (in the air), near the setpoint (``i
 near steady flight (``integral_speed_m_s``): it trims a constant error (a wrong mass, drag) and
 does not wind up during a manoeuvre.
 
-The rate at which :meth:`Controller.update` runs is the caller's choice (``dt`` is passed in);
-see :mod:`drones.onboard` for the relation to the physics rate.
+The controller is split as PX4's cascade: :meth:`Controller.position_control` (``mc_pos_control``)
+computes and holds an attitude setpoint (thrust, thrust axis and heading) at the estimator's
+rate; :meth:`Controller.attitude_control` (``mc_att_control`` + ``mc_rate_control`` + mixer) runs
+every control step on it, turned to the present attitude by the delta angle the gyro measured
+since (first order: the held axes ``u`` become ``u - d x u``). :meth:`Controller.update` does
+both at once. The rates are the caller's choice (``dt`` is passed in); see :mod:`drones.onboard`.
 """
 
 from __future__ import annotations

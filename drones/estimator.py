@@ -1,10 +1,14 @@
 """The onboard state estimator: IMU dead reckoning corrected by late motion-capture poses.
 
 :class:`Estimator` keeps, for N vehicles, position and velocity (world, m, m/s), attitude (body
-to world) and a gyro bias. Every IMU sample propagates the state to the present
-(:meth:`Estimator.predict`); a motion-capture pose, which was *captured* some time before it
-*arrives*, is compared with the estimate the filter had at the capture time (kept in a short
-history), and the innovation corrects the present state (:meth:`Estimator.fuse`). This is the
+to world) and a gyro bias. IMU samples are summed into a delta angle and a delta velocity, and
+every ``every``-th sample (``filter_rate_hz``, 120 Hz by default) the filter propagates its state
+on the sums (:meth:`Estimator.predict`), as PX4's EKF2 predicts on IMU data down-sampled to
+``EKF2_PREDICT_US`` (``src/modules/ekf2/EKF/imu_down_sampler``); between its updates the body
+rates and the delta angle are current (the output predictor the attitude controller uses). A
+motion-capture pose, which was *captured* some time before it *arrives*, is compared with the
+estimate the filter had at the capture time (kept in a short history on the filter's grid), and
+the innovation corrects the present state (:meth:`Estimator.fuse`). This is the
 delayed-measurement complementary filter that PX4's EKF2 and the Crazyflie's estimators use in
 spirit: the fusion horizon is the capture time, the output is predicted forward to now.
 

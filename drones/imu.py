@@ -54,29 +54,35 @@ class Imu:
         self.config = config
         self.rng = rng
         self.n = int(n)
-        # Drawn in a fixed order whatever the settings, so one seed gives one sequence.
-        self.gyro_bias = rng.normal(0.0, 1.0, (self.n, 3)) * config.gyro_bias_std
-        self.accel_bias = rng.normal(0.0, 1.0, (self.n, 3)) * config.accel_bias_std
+        # Drawn in a fixed order whatever the settings, so one seed gives one sequence. Both
+        # biases in one (N, 2, 3) array (gyro, accelerometer), added in one operation.
+        self._bias = np.empty((self.n, 2, 3))
+        self._bias[:, 0] = rng.normal(0.0, 1.0, (self.n, 3)) * config.gyro_bias_std
+        self._bias[:, 1] = rng.normal(0.0, 1.0, (self.n, 3)) * config.accel_bias_std
+        self.gyro_bias = self._bias[:, 0]  # (N, 3) rad/s, a view
+        self.accel_bias = self._bias[:, 1]  # (N, 3) m/s^2, a view
         rate = 1.0 / dt
-        # one standard-normal draw (N, 9) per sample: gyro noise, accel noise, bias step
+        # one standard-normal draw (N, 3, 3) per sample: gyro noise, accel noise, bias step
         self._std = np.repeat([config.gyro_noise_density * np.sqrt(rate),
                                config.accel_noise_density * np.sqrt(rate),
-                               config.accel_bias_random_walk * np.sqrt(dt)], 3)
+                               config.accel_bias_random_walk * np.sqrt(dt)], 3).reshape(3, 3)
         self._noisy = bool(self._std.any())
         self._g = np.array([0.0, 0.0, -GRAVITY])
+        self._world = np.zeros((self.n, 2, 3))  # angular velocity, specific force (world)
 
     def measure(
         self, rotation: np.ndarray, omega_world: np.ndarray, accel_world: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         """Gyro (N, 3) rad/s and accelerometer (N, 3) m/s^2, body frame, from the true
         rotation (N, 3, 3) body to world, angular velocity and acceleration in the world frame."""
-        rt = np.transpose(rotation, (0, 2, 1))
-        gyro = np.einsum("nij,nj->ni", rt, omega_world) + self.gyro_bias
-        accel = np.einsum("nij,nj->ni", rt, accel_world - self._g) + self.accel_bias
+        world = self._world
+        world[:, 0] = omega_world
+        np.subtract(accel_world, self._g, out=world[:, 1])
+        body = np.matmul(world, rotation)  # rows v^T R = (R^T v)^T
+        body += self._bias
         if self._noisy:
-            d = self.rng.standard_normal((self.n, 9))
+            d = self.rng.standard_normal((self.n, 3, 3))
             d *= self._std
-            gyro += d[:, 0:3]
-            accel += d[:, 3:6]
-            self.accel_bias += d[:, 6:9]
-        return gyro, accel
+            body += d[:, :2]
+            self.accel_bias += d[:, 2]
+        return body[:, 0], body[:, 1]

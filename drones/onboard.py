@@ -1,15 +1,24 @@
 """The onboard software of N vehicles: flight modes, estimator, controller and mixer, vectorised.
 
 :class:`Onboard` is what runs on each vehicle's autopilot, for N vehicles of one model at once.
-Every physics step (:meth:`Onboard.step`) it propagates the estimator with the IMU, fuses the
-motion-capture poses that arrived, runs the mode logic, and every ``control_every``-th step runs
-the controller, whose rotor-speed commands are held until the next control step.
+It is multi-rate, as PX4's modules are (each runs on its input topic's updates):
 
-Rates: the estimator runs at the physics rate (IMU sample per step); the controller at
-``physics_hz / control_every``. With the default 240 Hz physics and ``control_every = 1`` the
-controller runs at 240 Hz, one decision per physics step: a faster controller cannot act within a
-physics step, because the rotor forces are held constant over it. For 480 Hz control, run the
-physics at 480 Hz (``physics_hz`` of the world).
+- every physics step (:meth:`Onboard.step`) the IMU sample is summed into the estimator's delta
+  angle and delta velocity (PX4's ``ImuDownSampler`` in ``src/modules/ekf2/EKF``);
+- every ``round(physics_hz / EstimatorConfig.filter_rate_hz)``-th step (120 Hz on the 240 Hz
+  physics; EKF2 predicts every ``EKF2_PREDICT_US`` = 10 ms) the estimator predicts on the sums
+  and fuses the motion-capture poses that arrived, the mode logic runs, and the position
+  controller (``mc_pos_control``, run on each ``vehicle_local_position``) updates the attitude
+  setpoint it then holds (a command between updates refreshes it at once);
+- every ``control_every``-th step the attitude and rate control and the mixer
+  (``mc_att_control``, ``mc_rate_control``) turn the held setpoint by the delta angle turned since
+  the filter's update (EKF2's output predictor at the IMU rate) and give rotor-speed commands,
+  held until the next control step.
+
+With the default 240 Hz physics and ``control_every = 1`` the attitude control runs at 240 Hz,
+one decision per physics step: a faster controller cannot act within a physics step, because
+the rotor forces are held constant over it. For 480 Hz control, run the physics at 480 Hz
+(``physics_hz`` of the world).
 
 Modes (``MODE_NAMES``), as a PX4 pilot knows them:
 
@@ -323,11 +332,13 @@ class Onboard:
                 positions, velocities = np.asarray(positions)[keep], np.asarray(velocities)[keep]
                 accelerations, yaws = np.asarray(accelerations)[keep], np.asarray(yaws)[keep]
                 arrived = arrived[keep]
-        self.sp_position[v] = positions
-        self.sp_velocity[v] = velocities
-        self.sp_acceleration[v] = accelerations
-        self.sp_yaw[v] = yaws
-        self.sp_time[v] = arrived
+        # every vehicle, in order (a fleet's stream): slices, no indexing
+        sel = slice(None) if len(v) == self.n and (self.n == 1 or (v == self._all).all()) else v
+        self.sp_position[sel] = positions
+        self.sp_velocity[sel] = velocities
+        self.sp_acceleration[sel] = accelerations
+        self.sp_yaw[sel] = yaws
+        self.sp_time[sel] = arrived
 
     def receive_mocap(self, vehicles, capture_times, positions, quaternions,
                       arrival_times=None) -> None:
