@@ -151,6 +151,11 @@ class Controller:
         self._axes[:, 4] = self._axes[:, 2] = 1.0  # level, heading along body x
         self._axes_hat = self._axes.take(_HAT_INDEX, axis=1) * _HAT_SIGN
         self._world_axes = np.zeros((n, 2, 3))  # thrust axis and heading, world frame
+        self._body_axes = np.zeros((n, 2, 3))
+        self._errors = np.zeros((n, 6))
+        self._error_limit = np.repeat([c.max_position_error_m, c.max_velocity_error_m_s], 3)
+        self._integral_zone = np.repeat([c.integral_zone_m, c.integral_speed_m_s], 3)
+        self._pd_gains = np.vstack((np.diag(self.kp), np.diag(self.kd)))  # (6, 3)
         self._yaw_axis = np.zeros((n, 3))
         self._u_now = np.zeros((n, 8))
         self._du = np.zeros((n, 6, 1))
@@ -230,7 +235,7 @@ class Controller:
         sp_acceleration: np.ndarray,
         sp_yaw: np.ndarray,
         dt: float,
-        integrate: np.ndarray,
+        integrate: np.ndarray | None,
         position_weight: np.ndarray | None = None,
     ) -> None:
         """Update the held attitude setpoint (thrust and desired attitude) from the estimate.
@@ -238,33 +243,32 @@ class Controller:
         ``position``/``velocity`` (N, 3) world m, m/s; ``rotation`` (N, 3, 3) body to world,
         the attitude the setpoint is expressed against (:meth:`attitude_control` carries it to
         the present with the delta angle turned since); setpoints (N, 3) world and ``sp_yaw``
-        (N,) rad; ``integrate`` (N,) bool: which integrators run over ``dt`` s;
+        (N,) rad; ``integrate`` (N,) bool: which integrators run over ``dt`` s (None: all);
         ``position_weight`` (N, 3) in [0, 1] scales the position gain per axis (0 = the axis
         tracks velocity only, as in a descent without position).
         """
         c = self.config
-        e_p = sp_position - position
-        lim = c.max_position_error_m
-        np.minimum(e_p, lim, out=e_p)
-        np.maximum(e_p, -lim, out=e_p)
+        err = self._errors  # (N, 6): position and velocity errors, clamped
+        e_p, e_v = err[:, :3], err[:, 3:]
+        np.subtract(sp_position, position, out=e_p)
+        np.subtract(sp_velocity, velocity, out=e_v)
+        np.minimum(err, self._error_limit, out=err)
+        np.maximum(err, -self._error_limit, out=err)
         if position_weight is not None:
             e_p *= position_weight
-        e_v = sp_velocity - velocity
-        lim = c.max_velocity_error_m_s
-        np.minimum(e_v, lim, out=e_v)
-        np.maximum(e_v, -lim, out=e_v)
         if c.integral_gain > 0.0 and dt > 0.0:
-            # Conditional integration (anti-windup): only near the setpoint, so a large step does
-            # not wind the integrator up into a slow overshoot.
-            near = np.abs(e_p) < c.integral_zone_m
-            near &= np.abs(e_v) < c.integral_speed_m_s  # steady: a sag, not a manoeuvre
-            near &= integrate[:, None]
-            self.integral += (c.integral_gain * dt) * (e_p * near)
+            # Conditional integration (anti-windup): only near the setpoint and near steady
+            # flight (a sag, not a manoeuvre), so a large step does not wind the integrator up
+            # into a slow overshoot.
+            near = np.abs(err) < self._integral_zone
+            near = near[:, :3] & near[:, 3:]
+            if integrate is not None:
+                near &= integrate[:, None]
+            np.add(self.integral, e_p * (c.integral_gain * dt), out=self.integral, where=near)
             lim = c.integral_limit_m_s2
             np.minimum(self.integral, lim, out=self.integral)
             np.maximum(self.integral, -lim, out=self.integral)
-        force = self.kp * e_p
-        force += self.kd * e_v
+        force = err @ self._pd_gains  # kp e_p + kd e_v
         force += sp_acceleration
         force += self.integral
         force += self._gravity
@@ -273,21 +277,28 @@ class Controller:
         fz = force[:, 2]  # a view: clamping it clamps force
         np.minimum(fz, self.f_max, out=fz)
         np.maximum(fz, self.f_min, out=fz)
-        # Tilt limit on the horizontal part.
+        # Tilt limit on the horizontal part (fz > 0).
         horiz = np.hypot(force[:, 0], force[:, 1])
-        scale = np.minimum(1.0, (fz * self.tan_tilt) / np.maximum(horiz, 1e-12))
-        force[:, :2] *= scale[:, None]
+        tilt = horiz / fz
+        if (tilt.item() if self.n == 1 else tilt.max()) > self.tan_tilt:
+            scale = np.minimum(1.0, self.tan_tilt / np.maximum(tilt, 1e-12))
+            force[:, :2] *= scale[:, None]
+            horiz *= scale
         # Desired attitude from the force direction and the yaw setpoint: b3d along the force,
         # the heading (cos yaw, sin yaw, 0) less its part along b3d (Lee's b1d, unnormalised).
-        norm = np.hypot(horiz * scale, fz, out=self._thrust)
+        norm = np.hypot(horiz, fz, out=self._thrust)
         world = self._world_axes
         b3d = np.divide(force, norm[:, None], out=world[:, 0])
         yaw_axis = self._yaw_axis  # (cos yaw, sin yaw, 0)
         cy = np.cos(sp_yaw, out=yaw_axis[:, 0])
         sy = np.sin(sp_yaw, out=yaw_axis[:, 1])
-        np.subtract(yaw_axis, b3d * (b3d[:, 0] * cy + b3d[:, 1] * sy)[:, None], out=world[:, 1])
+        along = b3d[:, 0] * cy
+        along += b3d[:, 1] * sy
+        head = np.multiply(b3d, along[:, None], out=world[:, 1])
+        np.subtract(yaw_axis, head, out=head)
         # in the body frame: rows (R^T b3d)^T = b3d^T R, and their cross-product matrices
-        self._axes[:, :6] = np.matmul(world, rotation).reshape(self.n, 6).take(_AXES_ORDER, axis=1)
+        body = np.matmul(world, rotation, out=self._body_axes).reshape(self.n, 6)
+        np.take(body, _AXES_ORDER, axis=1, out=self._axes[:, :6], mode="clip")
         np.multiply(self._axes.take(_HAT_INDEX, axis=1), _HAT_SIGN, out=self._axes_hat)
 
     def attitude_control(self, rates: np.ndarray, delta_angle: np.ndarray | None) -> np.ndarray:

@@ -522,10 +522,10 @@ class Onboard:
         weight = None
         if count[Mode.OFFBOARD] == self.n:  # a formation flight's steady state: all on setpoints
             p_d, v_d, a_d, yaw_d = self.sp_position, self.sp_velocity, self.sp_acceleration, self.sp_yaw
-            integrate = flying
+            integrate = None  # all of them
         elif count[Mode.HOLD] + count[Mode.FAILSAFE_HOLD] == self.n:  # all holding a point
             p_d, v_d, a_d, yaw_d = self.hold_point, self._zeros, self._zeros, self.hold_yaw
-            integrate = flying
+            integrate = None
         else:
             p_d = self.hold_point.copy()
             v_d = np.zeros((self.n, 3))
