@@ -130,7 +130,7 @@ class Estimator:
         self._fusions = 0  # fusions with the small-angle correction
         self._head = -1
         self._updates = 0
-        self._g = np.array([0.0, 0.0, -GRAVITY])
+        self._2g = np.array([0.0, 0.0, -2.0 * GRAVITY])
 
     # --- outputs ---
     @property
@@ -191,11 +191,10 @@ class Estimator:
             self._r_raw = quat_to_matrix(matrix_to_quat(self._r_raw))
         self._rot = self._corr @ self._r_raw
         # the mean rotation over the interval (midpoint rule) takes the mean force to the world
-        a_world = np.matmul(rot_then + self._rot, a_body[:, :, None])[:, :, 0]
-        a_world *= 0.5
-        a_world += self._g
-        self.position += (self.velocity + (0.5 * T) * a_world) * T
-        self.velocity += T * a_world
+        a_world = np.matmul(rot_then + self._rot, a_body[:, :, None])[:, :, 0]  # twice it
+        a_world += self._2g
+        self.position += (self.velocity + (0.25 * T) * a_world) * T
+        self.velocity += (0.5 * T) * a_world
         self.samples = 0
         self.time = now
         self._record(now)
@@ -385,7 +384,7 @@ class Estimator:
                     reset = None if reset is None else reset[keep]
         r_then = self._corr[sel] @ r_raw_then
         # world frame, estimate -> measurement; sin(angle) axis is the angle to 2e-5 below 0.03 rad
-        e_mat = quat_to_matrix(z_q) @ np.transpose(r_then, (0, 2, 1))
+        e_mat = quat_to_matrix(z_q) @ r_then.transpose(0, 2, 1)
         e_r = e_mat.reshape(-1, 9) @ _VEE
         e_max2 = float((e_r * e_r).max())  # largest squared component
         if reset is not None or e_max2 > 1e-3 / 3.0:

@@ -86,7 +86,9 @@ class Mixer:
         self._inv_yaw = inv[:, 3]
         self.fmin = model.min_rotor_thrust_n
         self.fmax = model.max_rotor_thrust_n
-        self._inv_kf = 1.0 / model.thrust_coefficient
+        self._inv_t_kf = self._inv_t / model.thrust_coefficient
+        self._w2min = model.rotor_speed_min_rad_s ** 2
+        self._w2max = model.rotor_speed_max_rad_s ** 2
 
     def thrusts(self, wrench: np.ndarray) -> tuple[np.ndarray, bool]:
         """Rotor thrusts (N, 4), N, for ``wrench`` (N, 4): collective thrust N, body torques
@@ -113,11 +115,10 @@ class Mixer:
 
     def speeds(self, wrench: np.ndarray) -> np.ndarray:
         """Rotor-speed commands (N, 4), rad/s, for ``wrench`` (N, 4) (see :meth:`thrusts`)."""
-        f, inside = self.thrusts(wrench)
-        if inside:  # thrusts within [fmin, fmax]: the speeds are within their limits
-            f *= self._inv_kf
-            return np.sqrt(f, out=f)
-        return thrusts_to_speeds(self.model, f)
+        w2 = wrench @ self._inv_t_kf  # squared speeds of the unsaturated thrusts
+        if w2.min() >= self._w2min and w2.max() <= self._w2max:  # the common case
+            return np.sqrt(w2, out=w2)
+        return thrusts_to_speeds(self.model, self.thrusts(wrench)[0])
 
 
 _CACHE: dict[int, tuple[QuadrotorModel, Mixer]] = {}

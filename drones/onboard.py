@@ -397,7 +397,7 @@ class Onboard:
             if self.hover_thrust is not None and self._updates % self._hte_every == 0:
                 self.hover_thrust.update(self.controller.mass, self.controller.last_collective,
                                          est.rotation, est.accel_mean, est.position[:, 2],
-                                         est.velocity[:, 2], _FLYING[self.mode])
+                                         est.velocity[:, 2], self._flying)
             if self._pending:
                 self._fuse_pending(now)
             self._modes(now, est.filter_dt)
