@@ -118,8 +118,10 @@ class Truth:
     min_separation_m: float = float("inf")
     min_separation_time: float = float("nan")
     min_separation_pair: tuple[str, str] = ("", "")
-    _state: TrueState | None = None
-    _hist: list[tuple] = field(default_factory=list)
+    _latest: tuple | None = None  # (time, positions, quaternions, velocities, angular velocities)
+    _chunks: list[np.ndarray] = field(default_factory=list)  # history, (C, N, 13) each
+    _chunk_times: list[np.ndarray] = field(default_factory=list)
+    _fill: int = 0  # records in the last chunk
     _outside: np.ndarray | None = None
     _count: int = 0
     _built: np.ndarray | None = None  # positions at the last near-pair list build
@@ -128,20 +130,35 @@ class Truth:
     def record(self, time: float, positions, quaternions, velocities, angular_velocities,
                in_air: np.ndarray | None = None) -> None:
         """Called by the world after each physics step with the true states."""
-        self._state = TrueState(time, positions, quaternions, velocities, angular_velocities)
-        outside = np.any((positions < self.room_lo) | (positions > self.room_hi), axis=1)
-        if self._outside is None:
-            self._outside = np.zeros(len(positions), dtype=bool)
-        new = outside & ~self._outside
-        for i in np.flatnonzero(new):
-            self.room_exits.append(RoomExit(time, self.names[i], tuple(positions[i].tolist())))
+        self._latest = (time, positions, quaternions, velocities, angular_velocities)
+        outside = ((positions < self.room_lo) | (positions > self.room_hi)).any(axis=1)
+        if outside.any():
+            new = outside if self._outside is None else outside & ~self._outside
+            for i in np.flatnonzero(new):
+                self.room_exits.append(RoomExit(time, self.names[i], tuple(positions[i].tolist())))
         self._outside = outside
         if self.history_every and self._count % self.history_every == 0:
-            self._hist.append((time, positions.copy(), quaternions.copy(), velocities.copy(),
-                               angular_velocities.copy()))
+            self._store(time, positions, quaternions, velocities, angular_velocities)
         if len(positions) > 1:
             self._separation(time, positions, in_air)
         self._count += 1
+
+    def _store(self, time: float, positions, quaternions, velocities, angular_velocities) -> None:
+        """Copy one record into the preallocated history (chunks of about 0.5 MB: no arrays
+        made per record)."""
+        if not self._chunks or self._fill == len(self._chunk_times[-1]):
+            n = len(positions)
+            rows = max(16, min(4096, (1 << 19) // (104 * n)))
+            self._chunks.append(np.empty((rows, n, 13)))
+            self._chunk_times.append(np.empty(rows))
+            self._fill = 0
+        row, k = self._chunks[-1][self._fill], self._fill
+        row[:, 0:3] = positions
+        row[:, 3:7] = quaternions
+        row[:, 7:10] = velocities
+        row[:, 10:13] = angular_velocities
+        self._chunk_times[-1][k] = time
+        self._fill = k + 1
 
     def _separation(self, time: float, positions: np.ndarray, in_air) -> None:
         n = len(positions)
@@ -182,19 +199,21 @@ class Truth:
 
     def state(self) -> TrueState:
         """The true states after the latest physics step."""
-        if self._state is None:
+        if self._latest is None:
             raise RuntimeError("no physics step recorded yet")
-        return self._state
+        return TrueState(*self._latest)
 
     def history(self) -> TruthHistory:
         """Everything recorded so far, as arrays (empty if history is off)."""
-        if not self._hist:
+        if not self._chunks:
             n = len(self.names)
             z = np.zeros((0, n, 3))
             return TruthHistory(self.names, np.zeros(0), z, np.zeros((0, n, 4)), z.copy(), z.copy())
-        cols = list(zip(*self._hist))
-        return TruthHistory(self.names, np.array(cols[0]), np.stack(cols[1]), np.stack(cols[2]),
-                            np.stack(cols[3]), np.stack(cols[4]))
+        k = self._fill
+        s = np.concatenate(self._chunks[:-1] + [self._chunks[-1][:k]])
+        times = np.concatenate(self._chunk_times[:-1] + [self._chunk_times[-1][:k]])
+        return TruthHistory(self.names, times, s[:, :, 0:3].copy(), s[:, :, 3:7].copy(),
+                            s[:, :, 7:10].copy(), s[:, :, 10:13].copy())
 
     def collisions(self) -> list[ContactEvent]:
         """Contact episodes that count as collisions (see the module docstring)."""

@@ -235,6 +235,14 @@ class Vicon:
             for i, g in enumerate(self._occ_rngs):
                 self._occ_start[i] = g.exponential(1.0 / config.occlusion_rate_hz)
                 self._occ_end[i] = self._occ_start[i] + g.exponential(config.occlusion_mean_s)
+        self._occ_check = float(self._occ_start.min())  # no burst starts or ends before this, s
+        b = self._blackouts
+        self._blackout_lo = float(b[:, 1].min()) if len(b) else math.inf
+        self._blackout_hi = float(b[:, 2].max()) if len(b) else -math.inf
+        self._all = np.arange(self.n_bodies)
+        self._blk_size = max(4, min(256, 4096 // self.n_bodies))  # frames drawn at once
+        self._blk_k = self._blk_size
+        self._blk: tuple = ()
 
     def _resolve_blackouts(self, blackouts: tuple[ViconBlackout, ...]) -> np.ndarray:
         rows = []
@@ -317,39 +325,84 @@ class Vicon:
             w = min(max((t_nominal - t0) / (t - t0), 0.0), 1.0)
             p = p0 + w * (p - p0)
             q0 = np.asarray(q0, dtype=float)
-            q = q0 + w * (q * np.where((q * q0).sum(axis=1) < 0.0, -1.0, 1.0)[:, None] - q0)
-            q = q / np.linalg.norm(q, axis=1, keepdims=True)
+            # normalised linear interpolation on the shorter arc (normalised with the noise below)
+            q = (1.0 - w) * q0 + np.copysign(w, np.einsum("ij,ij->i", q, q0))[:, None] * q
             t = t_nominal
         self.frames_captured += 1
-        rng = self._rng
-        # fixed draw order per frame, whatever is dropped, so a seed gives one sequence
-        frame_lost = rng.random() < cfg.frame_loss_probability
-        jitter = rng.uniform(-cfg.jitter_s, cfg.jitter_s) if cfg.jitter_s > 0.0 else 0.0
-        dropped = rng.random(self.n_bodies) < cfg.dropout_probability
-        dp = rng.standard_normal((self.n_bodies, 3)) * cfg.position_noise_m
-        dr = rng.standard_normal((self.n_bodies, 3)) * cfg.attitude_noise_rad
-        visible = ~(dropped | self.occluded(t))
+        lost, jitter, any_dropped, dropped, dp, noise = self._draws()
+        hidden = self._hidden(t)
         faults = self.faults
         if faults is not None:
-            visible &= ~faults.hidden(t)
+            fh = faults.hidden(t)
+            hidden = fh if hidden is None else hidden | fh
+        if any_dropped:
+            hidden = dropped if hidden is None else hidden | dropped
         if cfg.volume_min is not None:
-            visible &= np.all((p >= cfg.volume_min) & (p <= cfg.volume_max), axis=1)
-        if frame_lost or not visible.any():
+            out = ~np.all((p >= cfg.volume_min) & (p <= cfg.volume_max), axis=1)
+            hidden = out if hidden is None else hidden | out
+        if hidden is None or not hidden.any():
+            idx = self._all
+        else:
+            idx = np.flatnonzero(~hidden)
+            if len(idx) == 0:
+                return 0
+            p, q, dp, noise = p[idx], q[idx], dp[idx], noise[idx]
+        if lost:
             return 0
         extra = faults.extra_latency(t) if faults is not None else 0.0
         arrival = max(t + cfg.latency_s + jitter + extra, self._last_arrival)
         self._last_arrival = arrival
-        idx = np.flatnonzero(visible)
-        qm = quat_multiply(q[idx], small_rotation(dr[idx]))
-        qm /= np.linalg.norm(qm, axis=1, keepdims=True)
-        m = len(idx)
-        pm = p[idx] + dp[idx]
+        # q_measured = q * dq, as dq's right-multiplication matrix on q, then normalised
+        qm = np.matmul(noise, q[:, :, None])[:, :, 0]
+        qm /= np.sqrt(np.einsum("ij,ij->i", qm, qm))[:, None]
+        pm = p + dp
         if faults is not None:
             faults.corrupt(t, idx, pm, qm)
-        self._queue.append(ViconSamples(idx, pm, qm, np.full(m, float(t)),
-                                        np.full(m, arrival)))
+        m = len(idx)
+        self._queue.append(ViconSamples(idx, pm, qm, np.full(m, float(t)), np.full(m, arrival)))
         self.samples_published += m
         return m
+
+    def _draws(self) -> tuple:
+        """This frame's random draws: (frame lost, jitter s, any body dropped, dropped (N,),
+        position noise (N, 3) m, attitude noise as right-multiplication matrices (N, 4, 4)).
+
+        Drawn for a block of frames at once, in a fixed order whatever is dropped (so a seed
+        gives one sequence): per frame a frame-loss uniform, a jitter uniform, N dropout
+        uniforms, N x 3 position and N x 3 attitude normals."""
+        k = self._blk_k
+        if k == self._blk_size:
+            self._refill()
+            k = 0
+        self._blk_k = k + 1
+        b = self._blk
+        return b[0][k], b[1][k], b[2][k], b[3][k], b[4][k], b[5][k]
+
+    def _refill(self) -> None:
+        cfg, rng, n = self.config, self._rng, self.n_bodies
+        size = self._blk_size
+        lost = rng.random(size) < cfg.frame_loss_probability
+        jitter = (rng.uniform(-cfg.jitter_s, cfg.jitter_s, size) if cfg.jitter_s > 0.0
+                  else np.zeros(size))
+        dropped = rng.random((size, n)) < cfg.dropout_probability
+        dp = rng.standard_normal((size, n, 3)) * cfg.position_noise_m
+        d = small_rotation(rng.standard_normal((size, n, 3)) * cfg.attitude_noise_rad)
+        dx, dy, dz, dw = d[..., 0], d[..., 1], d[..., 2], d[..., 3]
+        noise = np.stack((np.stack((dw, dz, -dy, dx), axis=-1),
+                          np.stack((-dz, dw, dx, dy), axis=-1),
+                          np.stack((dy, -dx, dw, dz), axis=-1),
+                          np.stack((-dx, -dy, -dz, dw), axis=-1)), axis=-2)
+        self._blk = (lost.tolist(), jitter.tolist(), dropped.any(axis=1).tolist(), dropped, dp, noise)
+        self._blk_k = 0
+
+    def _hidden(self, t: float) -> np.ndarray | None:
+        """:meth:`occluded` at ``t``, or None when no burst or blackout can cover ``t`` (the
+        common case, decided without array work)."""
+        if t >= self._occ_check or self._blackout_lo <= t < self._blackout_hi:
+            hidden = self.occluded(t)
+            self._occ_check = float(min(self._occ_start.min(), self._occ_end.min()))
+            return hidden
+        return None
 
     def arrived(self, t: float) -> ViconSamples:
         """Pop and return every sample that has arrived by ``t`` s, in arrival order."""

@@ -57,6 +57,9 @@ __all__ = ["RoomConfig", "BarConfig", "VehicleStart", "WorldConfig", "World", "v
 
 log = logging.getLogger(__name__)
 
+_FEW = 8  # up to this many vehicles, rotation matrices come from PyBullet, one call each
+_ORIGIN = (0.0, 0.0, 0.0)
+
 
 @dataclass(frozen=True)
 class RoomConfig:
@@ -197,16 +200,19 @@ class World:
         self.aero = Aerodynamics(self.model, self.n, config.ground_effect, config.downwash)
         self._rotor_pos = [tuple(r) for r in self.model.rotor_positions.tolist()]
         self._drag = np.asarray(self.model.drag_coefficients_n_s_m, dtype=float)
-        self._spins = np.asarray(self.model.rotor_spins, dtype=float)
+        self._inv_dt = 1.0 / self.dt
+        self._airborne_z = self.model.rest_height_m + 0.05
+        # (4, 6) maps to the body wrench [Fx, Fy, Fz, Mx, My, Mz]: rotor thrusts give the
+        # collective force and the roll and pitch moments, squared rotor speeds the drag torque
         alloc = self.model.allocation_matrix
-        self._alloc_torque = alloc[1:3]  # (2, 4) rotor thrusts -> Mx, My
-        self.positions = np.zeros((self.n, 3))
-        self.quaternions = np.zeros((self.n, 4))
-        self.velocities = np.zeros((self.n, 3))
-        self.angular_velocities = np.zeros((self.n, 3))
+        self._thrust_map = np.zeros((4, 6))
+        self._thrust_map[:, 2] = alloc[0]
+        self._thrust_map[:, 3:5] = alloc[1:3].T
+        self._yaw_map = -self.model.torque_coefficient * np.asarray(self.model.rotor_spins, dtype=float)
+        self._spin_map = np.zeros((4, 6))
+        self._spin_map[:, 5] = self._yaw_map
         self.accelerations = np.zeros((self.n, 3))
         self._read_states()
-        self.rotations = quat_to_matrix(self.quaternions)
         room = config.room
         self.truth = Truth(self.names, np.asarray(room.lo_m, float), np.asarray(room.hi_m, float),
                            history_every=config.history_every)
@@ -280,21 +286,35 @@ class World:
 
     # --- stepping ---
     def _read_states(self) -> None:
+        """Read every body's state with one pose and one velocity call each, into one packed
+        (N, 13) array (position, quaternion, velocity, angular velocity) whose column blocks
+        become :attr:`positions`, :attr:`quaternions`, ... (views, replaced every step, never
+        written); for a few vehicles each row also carries PyBullet's rotation matrix."""
         cid = self.client_id
         get_pose = p.getBasePositionAndOrientation
         get_vel = p.getBaseVelocity
-        pos, quat, vel, ang = [], [], [], []
-        for b in self.bodies:
-            x, q = get_pose(b, cid)
-            v, w = get_vel(b, cid)
-            pos.append(x)
-            quat.append(q)
-            vel.append(v)
-            ang.append(w)
-        self.positions = np.array(pos)
-        self.quaternions = np.array(quat)
-        self.velocities = np.array(vel)
-        self.angular_velocities = np.array(ang)
+        rows = []
+        if self.n > _FEW:
+            for b in self.bodies:
+                x, q = get_pose(b, cid)
+                v, w = get_vel(b, cid)
+                rows.append(x + q + v + w)
+        else:  # one PyBullet call per matrix beats the vectorised formula's twenty numpy calls
+            to_matrix = p.getMatrixFromQuaternion
+            for b in self.bodies:
+                x, q = get_pose(b, cid)
+                v, w = get_vel(b, cid)
+                rows.append(x + q + v + w + to_matrix(q))
+        s = np.array(rows)
+        self.state = s
+        self.positions = s[:, 0:3]
+        self.quaternions = s[:, 3:7]
+        self.velocities = s[:, 7:10]
+        self.angular_velocities = s[:, 10:13]
+        if self.n > _FEW:
+            self.rotations = quat_to_matrix(self.quaternions, normalise=False)
+        else:
+            self.rotations = s[:, 13:22].reshape(self.n, 3, 3)
 
     def step(self, rotor_commands: np.ndarray, powered: np.ndarray | None = None) -> None:
         """Advance one physics step with rotor-speed commands (N, 4) rad/s held over the step.
@@ -306,59 +326,44 @@ class World:
         speeds = self.motors.step(rotor_commands, dt, powered)
         sq = speeds * speeds
         thrusts = self.model.thrust_coefficient * sq  # (N, 4), free air
-        yaw_torque = -(self.model.torque_coefficient * sq) @ self._spins  # (N,)
         R = self.rotations
         factors = self.aero.thrust_factors(self.positions, R, thrusts)
         if factors is not None:
             thrusts *= factors
         self.thrusts = thrusts
-        v = self.velocities
-        v_body = np.einsum("nji,nj->ni", R, v)
-        drag_world = np.einsum("nij,nj->ni", R, -self._drag * v_body)
+        v_body = np.matmul(self.velocities[:, None, :], R)[:, 0, :]  # R^T v
         apply_force = p.applyExternalForce
         apply_torque = p.applyExternalTorque
-        world_frame = p.WORLD_FRAME
-        pos = self.positions.tolist()
+        lf = p.LINK_FRAME  # body axes at the centre of mass: PyBullet rotates in C
         if self.config.rotor_forces == "per_rotor":
-            lf = p.LINK_FRAME
             r0, r1, r2, r3 = self._rotor_pos
-            tq = (R[:, :, 2] * yaw_torque[:, None]).tolist()
-            for b, ti, di, pi, qi in zip(self.bodies, thrusts.tolist(), drag_world.tolist(), pos, tq):
+            drag = (-self._drag * v_body).tolist()
+            yaw = (sq @ self._yaw_map).tolist()
+            for b, ti, di, qi in zip(self.bodies, thrusts.tolist(), drag, yaw):
                 apply_force(b, -1, (0.0, 0.0, ti[0]), r0, lf, cid)
                 apply_force(b, -1, (0.0, 0.0, ti[1]), r1, lf, cid)
                 apply_force(b, -1, (0.0, 0.0, ti[2]), r2, lf, cid)
                 apply_force(b, -1, (0.0, 0.0, ti[3]), r3, lf, cid)
-                apply_force(b, -1, di, pi, world_frame, cid)
-                apply_torque(b, -1, qi, world_frame, cid)
+                apply_force(b, -1, di, _ORIGIN, lf, cid)
+                apply_torque(b, -1, (0.0, 0.0, qi), lf, cid)
         else:
-            total = thrusts.sum(axis=1)
-            force = (R[:, :, 2] * total[:, None] + drag_world).tolist()
-            mxy = thrusts @ self._alloc_torque.T  # (N, 2)
-            torque_body = np.column_stack([mxy, yaw_torque])
-            torque = np.einsum("nij,nj->ni", R, torque_body).tolist()
-            for b, fi, pi, qi in zip(self.bodies, force, pos, torque):
-                apply_force(b, -1, fi, pi, world_frame, cid)
-                apply_torque(b, -1, qi, world_frame, cid)
+            # body wrench [F, M]: rotor thrusts -> (0, 0, sum T, Mx, My), squared speeds -> Mz
+            wrench = thrusts @ self._thrust_map + sq @ self._spin_map
+            wrench[:, :3] -= self._drag * v_body
+            for b, wi in zip(self.bodies, wrench.tolist()):
+                apply_force(b, -1, wi[:3], _ORIGIN, lf, cid)
+                apply_torque(b, -1, wi[3:], lf, cid)
         prev_v = self.velocities
         p.stepSimulation(physicsClientId=cid)
         self.steps += 1
         self.time = self.steps * dt
         self._prev_velocities = prev_v
         self._read_states()
-        self.accelerations = (self.velocities - prev_v) / dt
-        self.rotations = self._rotation_matrices()
-        airborne = self.positions[:, 2] > self.model.rest_height_m + 0.05
+        self.accelerations = (self.velocities - prev_v) * self._inv_dt
+        airborne = self.positions[:, 2] > self._airborne_z
         self.truth.record(self.time, self.positions, self.quaternions, self.velocities,
                           self.angular_velocities, in_air=airborne)
         self._contacts_update()
-
-    def _rotation_matrices(self) -> np.ndarray:
-        """Body-to-world rotations (N, 3, 3) of the present quaternions: for a few vehicles one
-        PyBullet call each is cheaper than the vectorised formula's twenty numpy calls."""
-        if self.n > 8:
-            return quat_to_matrix(self.quaternions, normalise=False)
-        to_matrix = p.getMatrixFromQuaternion
-        return np.array([to_matrix(q) for q in self.quaternions.tolist()]).reshape(self.n, 3, 3)
 
     # --- contacts ---
     def _contacts_update(self, initial: bool = False) -> None:
