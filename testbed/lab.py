@@ -77,6 +77,8 @@ __all__ = ["LabConfig", "Lab", "GroundPoses", "VehicleState"]
 
 log = logging.getLogger(__name__)
 
+_EPS_T = 1e-9  # s, as testbed.vicon
+
 
 @dataclass(frozen=True)
 class LabConfig:
@@ -211,15 +213,15 @@ class Lab:
         if vicon.due(t):
             vicon.update(t, world.positions, world.quaternions, self._previous)
         self._previous = (t, world.positions, world.quaternions)  # arrays replaced, never written
-        arrived = vicon.arrived(t)
-        if len(arrived):
+        if vicon.next_arrival_time <= t + _EPS_T:
+            arrived = vicon.arrived(t)
             self._ground_update(arrived)
             if self.mocap_link is None:
                 onboard.receive_mocap(arrived.vehicle, arrived.capture_times, arrived.positions,
                                       arrived.quaternions, arrival_times=arrived.arrival_times)
             else:  # the ground forwards each pose the moment it arrives
                 self.mocap_link.send_many(arrived.arrival_times, arrived.vehicle,
-                                          [_pose_payload(arrived, k) for k in range(len(arrived))])
+                                          list(_pose_payloads(arrived)))
         self._deliver(t)
         gyro, accel = self.imu.measure(world.rotations, world.angular_velocities, world.accelerations)
         commands = onboard.step(t, gyro, accel)
@@ -254,15 +256,15 @@ class Lab:
         packets = self.radio.deliver(t)
         if packets:
             vehicles, payloads, sent, arrived = zip(*packets)
-            p, v, a, yaw = zip(*payloads)
-            onboard.set_setpoints(np.array(vehicles), np.array(p), np.array(v), np.array(a),
-                                  np.array(yaw), stamps=np.array(sent), arrival_times=np.array(arrived))
+            s = np.array(payloads)  # (K, 10) rows of [position, velocity, acceleration, yaw]
+            onboard.set_setpoints(np.array(vehicles), s[:, 0:3], s[:, 3:6], s[:, 6:9], s[:, 9],
+                                  stamps=np.array(sent), arrival_times=np.array(arrived))
         if self.mocap_link is not None:
             poses = self.mocap_link.deliver(t)
             if poses:
                 vehicles, payloads, _, arrived = zip(*poses)
-                tc, p, q = zip(*payloads)
-                onboard.receive_mocap(np.array(vehicles), np.array(tc), np.array(p), np.array(q),
+                s = np.array(payloads)  # (K, 8) rows of [capture time, position, quaternion]
+                onboard.receive_mocap(np.array(vehicles), s[:, 0], s[:, 1:4], s[:, 4:8],
                                       arrival_times=np.array(arrived))
 
     # --- commands ---
@@ -325,7 +327,7 @@ class Lab:
         if not (np.isfinite(pos).all() and np.isfinite(vel).all() and np.isfinite(acc).all()
                 and np.isfinite(yaw).all()):
             raise ValueError("setpoints must be finite numbers")
-        return self.radio.send_many(self.time, idx, list(zip(pos, vel, acc, yaw.tolist())))
+        return self.radio.send_many(self.time, idx, list(np.column_stack((pos, vel, acc, yaw))))
 
     # --- what the ground sees ---
     def poses(self) -> GroundPoses:
@@ -389,6 +391,7 @@ class Lab:
         self.close()
 
 
-def _pose_payload(s: ViconSamples, k: int) -> tuple[float, np.ndarray, np.ndarray]:
-    """The radio payload forwarding sample ``k`` of ``s``: (capture time, position, quaternion)."""
-    return (float(s.capture_times[k]), s.positions[k], s.quaternions[k])
+def _pose_payloads(s: ViconSamples) -> np.ndarray:
+    """The radio payloads forwarding the samples ``s``: (M, 8) rows of [capture time s,
+    position m, quaternion xyzw]."""
+    return np.column_stack((s.capture_times, s.positions, s.quaternions))

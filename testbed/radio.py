@@ -54,6 +54,7 @@ __all__ = ["RadioConfig", "RadioOutage", "RadioLink", "Delivery"]
 log = logging.getLogger(__name__)
 
 _EPS_T = 1e-9  # s
+_BLOCK = 1024  # uniforms drawn at once
 
 
 @dataclass(frozen=True)
@@ -138,6 +139,8 @@ class RadioLink:
                 self._burst_end[i] = self._burst_start[i] + g.exponential(config.burst_mean_s)
         self.sent = np.zeros(self.n_vehicles, dtype=np.int64)
         self.lost = np.zeros(self.n_vehicles, dtype=np.int64)
+        self._u_block = np.zeros(0)
+        self._u_next = 0
 
     def _resolve(self, o: RadioOutage) -> tuple[int, float, float]:
         if isinstance(o.vehicle, str):
@@ -182,40 +185,54 @@ class RadioLink:
             raise ValueError(f"{k} vehicles for {len(payloads)} payloads")
         if k == 0:
             return np.zeros(0, dtype=bool)
-        if v.min() < 0 or v.max() >= self.n_vehicles:
-            bad = int(v[(v < 0) | (v >= self.n_vehicles)][0])
-            raise IndexError(f"vehicle {bad} out of range 0..{self.n_vehicles - 1}")
-        times = np.broadcast_to(np.asarray(t, dtype=float), (k,))
-        if times[0] < self._last_send - _EPS_T or (k > 1 and np.any(np.diff(times) < -_EPS_T)):
-            raise ValueError(f"time went backwards: send at {times.min()} s after "
-                             f"{max(self._last_send, float(times[0]))} s")
-        self._last_send = float(times[-1])
+        n = self.n_vehicles
+        vl = v.tolist()  # small batches: Python's min, max and set beat numpy's reductions
+        if min(vl) < 0 or max(vl) >= n:
+            bad = next(i for i in vl if not 0 <= i < n)
+            raise IndexError(f"vehicle {bad} out of range 0..{n - 1}")
+        if np.ndim(t) == 0:
+            first = last = float(t)
+            tl = [first] * k
+        else:
+            tl = np.asarray(t, dtype=float).reshape(-1).tolist()
+            if len(tl) == 1:
+                tl = tl * k
+            elif len(tl) != k:
+                raise ValueError(f"{len(tl)} send times for {k} packets")
+            first, last = tl[0], tl[-1]
+            if any(b < a - _EPS_T for a, b in zip(tl, tl[1:])):
+                raise ValueError(f"time went backwards: send at {min(tl)} s after {first} s")
+        if first < self._last_send - _EPS_T:
+            raise ValueError(f"time went backwards: send at {first} s after {self._last_send} s")
+        self._last_send = last
         cfg = self.config
-        unique = k == 1 or len(np.unique(v)) == k  # one packet per vehicle (the usual case)
+        unique = k == 1 or len(set(vl)) == k  # one packet per vehicle (the usual case)
         if unique:
             self.sent[v] += 1
         else:
             np.add.at(self.sent, v, 1)
-        # fixed draw order per call, lost or not
-        ok = self._rng.random(k) >= cfg.loss_probability
-        when = times + cfg.latency_s
+        # fixed draw order per call, lost or not: K loss uniforms, then K jitter uniforms
+        u = self._uniforms(2 * k)
+        ok = u[:k] >= cfg.loss_probability
+        when = np.array(tl) + cfg.latency_s
         if cfg.jitter_s > 0.0:
-            when = when + self._rng.uniform(-cfg.jitter_s, cfg.jitter_s, k)
+            when += -cfg.jitter_s + (cfg.jitter_s + cfg.jitter_s) * u[k:]
         faults = self.faults
         if cfg.burst_rate_hz > 0.0 or faults is not None or self._outages:
             for j in range(k):
-                tj, vj = float(times[j]), int(v[j])
-                if ok[j] and (self.link_down(tj, vj) or (faults is not None and faults.lose(tj, vj))):
+                if ok[j] and (self.link_down(tl[j], vl[j]) or
+                              (faults is not None and faults.lose(tl[j], vl[j]))):
                     ok[j] = False
         keep = ok
         if faults is not None:
-            extra = np.array([faults.extra_delay(float(tj)) for tj in times])
+            extra = np.array([faults.extra_delay(tj) for tj in tl])
             when = when + extra
             keep = ok & (extra <= 0.0)  # a reorder window: late, free to overtake or be overtaken
-        all_ok = bool(ok.all())
+        n_ok = int(np.count_nonzero(ok))
+        all_ok = n_ok == k
         if not all_ok:
             np.add.at(self.lost, v[~ok], 1)
-        if not cfg.reorder and keep.any():
+        if not cfg.reorder and (n_ok if keep is ok else np.count_nonzero(keep)):
             if unique and all_ok and keep is ok:
                 when = np.maximum(when, self._last_delivery[v])
                 self._last_delivery[v] = when
@@ -228,10 +245,22 @@ class RadioLink:
                     when[j] = max(when[j], self._last_delivery[v[j]])
                     self._last_delivery[v[j]] = when[j]
         push, seq, heap = heapq.heappush, self._seq, self._heap
-        vl, tl, wl = v.tolist(), times.tolist(), when.tolist()
+        wl = when.tolist()
         for j in (range(k) if all_ok else np.flatnonzero(ok).tolist()):
             push(heap, (wl[j], next(seq), Delivery(vl[j], payloads[j], tl[j], wl[j])))
         return ok
+
+    def _uniforms(self, m: int) -> np.ndarray:
+        """The next ``m`` uniforms on [0, 1) of this link's generator, drawn ahead in blocks
+        and consumed in order: the same doubles, in the same order, as one ``random`` call
+        per need (``uniform(a, b)`` is ``a + (b - a) * random()``), at one generator call per
+        few hundred packets."""
+        i = self._u_next
+        if i + m > len(self._u_block):
+            self._u_block = np.concatenate((self._u_block[i:], self._rng.random(max(_BLOCK, m))))
+            i = 0
+        self._u_next = i + m
+        return self._u_block[i:i + m]
 
     def deliver(self, t: float) -> list[Delivery]:
         """Pop every packet due by ``t`` s, in delivery order (ties in send order)."""

@@ -418,6 +418,11 @@ class Vicon:
                                "arrival_times")))
 
     @property
+    def next_arrival_time(self) -> float:
+        """Arrival time of the next sample in flight, s (inf when none is)."""
+        return float(self._queue[0].arrival_times[0]) if self._queue else math.inf
+
+    @property
     def in_flight(self) -> int:
         """Number of samples captured but not yet arrived."""
         return sum(len(s) for s in self._queue)
