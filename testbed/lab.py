@@ -221,7 +221,7 @@ class Lab:
                                       arrived.quaternions, arrival_times=arrived.arrival_times)
             else:  # the ground forwards each pose the moment it arrives
                 self.mocap_link.send_many(arrived.arrival_times, arrived.vehicle,
-                                          list(_pose_payloads(arrived)))
+                                          _pose_payloads(arrived))
         self._deliver(t)
         gyro, accel = self.imu.measure(world.rotations, world.angular_velocities, world.accelerations)
         commands = onboard.step(t, gyro, accel)
@@ -253,19 +253,17 @@ class Lab:
 
     def _deliver(self, t: float) -> None:
         onboard = self.onboard
-        packets = self.radio.deliver(t)
-        if packets:
-            vehicles, payloads, sent, arrived = zip(*packets)
-            s = np.array(payloads)  # (K, 10) rows of [position, velocity, acceleration, yaw]
-            onboard.set_setpoints(np.array(vehicles), s[:, 0:3], s[:, 3:6], s[:, 6:9], s[:, 9],
-                                  stamps=np.array(sent), arrival_times=np.array(arrived))
+        d = self.radio.deliver_arrays(t)
+        if len(d):
+            s = np.asarray(d.payloads)  # (K, 10) rows of [position, velocity, acceleration, yaw]
+            onboard.set_setpoints(d.vehicle, s[:, 0:3], s[:, 3:6], s[:, 6:9], s[:, 9],
+                                  stamps=d.sent_time, arrival_times=d.delivery_time)
         if self.mocap_link is not None:
-            poses = self.mocap_link.deliver(t)
-            if poses:
-                vehicles, payloads, _, arrived = zip(*poses)
-                s = np.array(payloads)  # (K, 8) rows of [capture time, position, quaternion]
-                onboard.receive_mocap(np.array(vehicles), s[:, 0], s[:, 1:4], s[:, 4:8],
-                                      arrival_times=np.array(arrived))
+            d = self.mocap_link.deliver_arrays(t)
+            if len(d):
+                s = np.asarray(d.payloads)  # (K, 8) rows of [capture time, position, quaternion]
+                onboard.receive_mocap(d.vehicle, s[:, 0], s[:, 1:4], s[:, 4:8],
+                                      arrival_times=d.delivery_time)
 
     # --- commands ---
     def _select(self, names: Sequence[str] | str | None) -> np.ndarray:
@@ -327,7 +325,7 @@ class Lab:
         if not (np.isfinite(pos).all() and np.isfinite(vel).all() and np.isfinite(acc).all()
                 and np.isfinite(yaw).all()):
             raise ValueError("setpoints must be finite numbers")
-        return self.radio.send_many(self.time, idx, list(np.column_stack((pos, vel, acc, yaw))))
+        return self.radio.send_many(self.time, idx, np.column_stack((pos, vel, acc, yaw)))
 
     # --- what the ground sees ---
     def poses(self) -> GroundPoses:

@@ -31,6 +31,11 @@ API::
     radio.send_many(t, vehicles, payloads) -> (K,) bool
     for d in radio.deliver(t):                     # pops packets due by t, in delivery order
         d.vehicle, d.payload, d.sent_time, d.delivery_time
+    d = radio.deliver_arrays(t)                    # the same as arrays (Deliveries): vehicle,
+                                                   # payloads, sent_time, delivery_time
+
+Queued packets are kept as one batch per send call (arrays sorted by delivery time), so a
+call to 200 vehicles costs a few numpy calls, not 200 queue operations.
 
 ``payload`` is any Python object, passed through untouched (not copied). Randomness only from the
 Generator given (give each link its own, e.g. ``rng.spawn``).
@@ -39,7 +44,6 @@ Generator given (give each link its own, e.g. ``rng.spawn``).
 from __future__ import annotations
 
 import heapq
-import itertools
 import logging
 import math
 from dataclasses import dataclass, field
@@ -49,7 +53,7 @@ import numpy as np
 
 from drones.config import spec
 
-__all__ = ["RadioConfig", "RadioOutage", "RadioLink", "Delivery"]
+__all__ = ["RadioConfig", "RadioOutage", "RadioLink", "Delivery", "Deliveries"]
 
 log = logging.getLogger(__name__)
 
@@ -110,6 +114,46 @@ class Delivery(NamedTuple):
     delivery_time: float
 
 
+@dataclass(frozen=True)
+class Deliveries:
+    """Packets delivered, in delivery order (ties in send order), as arrays of M rows:
+    ``vehicle`` (M,) int; ``payloads`` the M payloads (rows of the array given to
+    :meth:`RadioLink.send_many`, or a list); ``sent_time``, ``delivery_time`` (M,) s."""
+
+    vehicle: np.ndarray
+    payloads: Any
+    sent_time: np.ndarray
+    delivery_time: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.vehicle)
+
+
+_NONE = Deliveries(np.zeros(0, dtype=np.intp), (), np.zeros(0), np.zeros(0))
+for _a in (_NONE.vehicle, _NONE.sent_time, _NONE.delivery_time):
+    _a.flags.writeable = False
+
+
+@dataclass
+class _Batch:
+    """The packets of one send call still in flight, sorted by delivery time (``last`` the
+    latest, s); packet ``k`` is the call's ``rows[k]``-th (None: the k-th), sequence number
+    ``base + rows[k]``; ``cursor`` is the first not yet delivered."""
+
+    when: np.ndarray
+    base: int
+    rows: np.ndarray | None
+    vehicle: np.ndarray
+    sent: np.ndarray
+    payloads: Any
+    last: float
+    cursor: int = 0
+
+    def seq(self, k: int) -> int:
+        """Sequence number of packet ``k``."""
+        return self.base + (k if self.rows is None else int(self.rows[k]))
+
+
 class RadioLink:
     """Packets from the ground to ``n_vehicles`` vehicles (see the module docstring)."""
 
@@ -125,8 +169,10 @@ class RadioLink:
         self._rng = rng
         # each vehicle's bursts on its own stream: queries never shift any other draw
         self._burst_rngs = rng.spawn(self.n_vehicles) if config.burst_rate_hz > 0.0 else []
-        self._heap: list[tuple[float, int, Delivery]] = []
-        self._seq = itertools.count()
+        # one entry per send call still in flight: (next delivery time, its sequence number, batch)
+        self._heap: list[tuple[float, int, _Batch]] = []
+        self._next_seq = 0  # packets sent so far: the sequence number of the next
+        self._queued = 0
         self._last_delivery = np.full(self.n_vehicles, -math.inf)
         self._last_send = -math.inf
         self._outages = [self._resolve(o) for o in config.outages]
@@ -194,14 +240,13 @@ class RadioLink:
             first = last = float(t)
             tl = [first] * k
         else:
-            tl = np.asarray(t, dtype=float).reshape(-1).tolist()
-            if len(tl) == 1:
-                tl = tl * k
-            elif len(tl) != k:
-                raise ValueError(f"{len(tl)} send times for {k} packets")
+            ta = np.asarray(t, dtype=float).reshape(-1)
+            if len(ta) not in (1, k):
+                raise ValueError(f"{len(ta)} send times for {k} packets")
+            if len(ta) > 1 and np.any(np.diff(ta) < -_EPS_T):
+                raise ValueError(f"time went backwards: send at {ta.min()} s after {ta[0]} s")
+            tl = ta.tolist() if len(ta) == k else ta.tolist() * k
             first, last = tl[0], tl[-1]
-            if any(b < a - _EPS_T for a, b in zip(tl, tl[1:])):
-                raise ValueError(f"time went backwards: send at {min(tl)} s after {first} s")
         if first < self._last_send - _EPS_T:
             raise ValueError(f"time went backwards: send at {first} s after {self._last_send} s")
         self._last_send = last
@@ -244,11 +289,28 @@ class RadioLink:
                 for j in np.flatnonzero(keep):
                     when[j] = max(when[j], self._last_delivery[v[j]])
                     self._last_delivery[v[j]] = when[j]
-        push, seq, heap = heapq.heappush, self._seq, self._heap
-        wl = when.tolist()
-        for j in (range(k) if all_ok else np.flatnonzero(ok).tolist()):
-            push(heap, (wl[j], next(seq), Delivery(vl[j], payloads[j], tl[j], wl[j])))
+        self._queue_batch(v, payloads, np.array(tl), when, None if all_ok else np.flatnonzero(ok))
         return ok
+
+    def _queue_batch(self, v: np.ndarray, payloads: Sequence[Any], sent: np.ndarray,
+                     when: np.ndarray, rows: np.ndarray | None) -> None:
+        """Queue the packets ``rows`` (None: all) of one call as one batch sorted by delivery
+        time, ties in send order (the order a per-packet queue would give)."""
+        base = self._next_seq
+        self._next_seq += len(v)
+        if rows is None and len(v) > 1:
+            rows = np.argsort(when, kind="stable")
+        elif rows is not None:
+            if len(rows) == 0:
+                return
+            rows = rows[np.argsort(when[rows], kind="stable")]
+        if rows is None:  # a single packet
+            b = _Batch(when, base, None, v, sent, payloads, float(when[0]))
+        else:
+            pl = payloads[rows] if isinstance(payloads, np.ndarray) else [payloads[j] for j in rows.tolist()]
+            b = _Batch(when[rows], base, rows, v[rows], sent[rows], pl, float(when[rows[-1]]))
+        heapq.heappush(self._heap, (float(b.when[0]), base + (0 if rows is None else int(rows[0])), b))
+        self._queued += len(b.when)
 
     def _uniforms(self, m: int) -> np.ndarray:
         """The next ``m`` uniforms on [0, 1) of this link's generator, drawn ahead in blocks
@@ -264,12 +326,42 @@ class RadioLink:
 
     def deliver(self, t: float) -> list[Delivery]:
         """Pop every packet due by ``t`` s, in delivery order (ties in send order)."""
-        out = []
-        while self._heap and self._heap[0][0] <= t + _EPS_T:
-            out.append(heapq.heappop(self._heap)[2])
-        return out
+        d = self.deliver_arrays(t)
+        return [Delivery(*row) for row in zip(d.vehicle.tolist(), d.payloads, d.sent_time.tolist(),
+                                              d.delivery_time.tolist())]
+
+    def deliver_arrays(self, t: float) -> "Deliveries":
+        """:meth:`deliver` as arrays (no object per packet): the packets due by ``t`` s."""
+        heap = self._heap
+        if not heap or heap[0][0] > t + _EPS_T:
+            return _NONE
+        parts = []
+        due = t + _EPS_T
+        while heap and heap[0][0] <= due:
+            b = heapq.heappop(heap)[2]
+            c = b.cursor
+            j = len(b.when) if b.last <= due else c + int(b.when[c:].searchsorted(due, side="right"))
+            parts.append((b, c, j))
+            if j < len(b.when):
+                b.cursor = j
+                heapq.heappush(heap, (float(b.when[j]), b.seq(j), b))
+        self._queued -= sum(j - c for _, c, j in parts)
+        if len(parts) == 1:
+            b, c, j = parts[0]
+            return Deliveries(b.vehicle[c:j], b.payloads[c:j], b.sent[c:j], b.when[c:j])
+        when = np.concatenate([b.when[c:j] for b, c, j in parts])
+        seq = np.concatenate([b.base + (np.arange(c, j) if b.rows is None else b.rows[c:j])
+                              for b, c, j in parts])
+        order = np.lexsort((seq, when))
+        if all(isinstance(b.payloads, np.ndarray) for b, _, _ in parts):
+            pl = np.concatenate([b.payloads[c:j] for b, c, j in parts])[order]
+        else:
+            flat = [x for b, c, j in parts for x in b.payloads[c:j]]
+            pl = [flat[i] for i in order.tolist()]
+        return Deliveries(np.concatenate([b.vehicle[c:j] for b, c, j in parts])[order], pl,
+                          np.concatenate([b.sent[c:j] for b, c, j in parts])[order], when[order])
 
     @property
     def in_flight(self) -> int:
         """Packets sent and not yet delivered."""
-        return len(self._heap)
+        return self._queued
