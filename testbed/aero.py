@@ -108,6 +108,8 @@ class Aerodynamics:
         # Ground effect below 0.1 % is not computed: z / R beyond sqrt(k / 0.001).
         self._ge_height = model.prop_radius_m * np.sqrt(model.ground_effect_coefficient / 1e-3)
         self._reach = model.arm_length_m + model.prop_radius_m
+        self._hub_centre = self._rotors.mean(axis=1)  # (3,) body frame
+        self._inflow_on = False  # last_inflow has non-zero entries
         self.last_inflow = np.zeros((self.n, 4))  # m/s, downwash on each rotor at the last call
         self._built: np.ndarray | None = None  # positions at the last Verlet-list build
         self._cand: tuple[np.ndarray, np.ndarray] = (np.zeros(0, int), np.zeros(0, int))
@@ -119,14 +121,23 @@ class Aerodynamics:
         low = self.ground_effect and bool((positions[:, 2] < self._ge_height + self._reach).any())
         if not (low or self.downwash):
             return None
+        pairs = None
+        if self.downwash:  # the pair search needs only the hubs' centre: position + R c
+            pairs = self._pairs(positions + rotations @ self._hub_centre)
+            if len(pairs[0]) == 0:
+                pairs = None
+                if self._inflow_on:
+                    self.last_inflow[:] = 0.0
+                    self._inflow_on = False
+        if not low and pairs is None:
+            return None
         hubs = positions[:, :, None] + rotations @ self._rotors  # (N, 3, 4) world
         factor = None
         if low:
             factor = ground_effect_factor(self.model, hubs[:, 2, :])
-        if self.downwash:
-            d = self._downwash(hubs, thrusts)
-            if d is not None:
-                factor = d if factor is None else factor * d
+        if pairs is not None:
+            d = self._downwash(hubs, thrusts, *pairs)
+            factor = d if factor is None else factor * d
         return factor
 
     def _near(self, positions: np.ndarray, up: np.ndarray | None, lo: np.ndarray | None,
@@ -159,11 +170,8 @@ class Aerodynamics:
             self._cand = self._near(positions, None, None, _MARGIN_M)
         return self._near(positions, *self._cand, 0.0)
 
-    def _downwash(self, hubs: np.ndarray, thrusts: np.ndarray) -> np.ndarray | None:
-        up, lo = self._pairs(hubs.mean(axis=2))
-        if len(up) == 0:
-            self.last_inflow[:] = 0.0
-            return None
+    def _downwash(self, hubs: np.ndarray, thrusts: np.ndarray, up: np.ndarray,
+                  lo: np.ndarray) -> np.ndarray:
         src = np.take(hubs, up, axis=0)  # (P, 3, 4): the upper vehicle's rotor hubs
         dst = np.take(hubs, lo, axis=0)
         # (P, 4 sources, 4 receivers)
@@ -175,6 +183,7 @@ class Aerodynamics:
         inflow = np.zeros((self.n, 4))
         np.add.at(inflow, lo, u.sum(axis=1))
         self.last_inflow = inflow
+        self._inflow_on = True
         hit = np.unique(lo)
         v_h = np.sqrt(np.maximum(thrusts[hit], 1e-9) / (2.0 * AIR_DENSITY * self._area))
         factor = np.ones((self.n, 4))

@@ -163,13 +163,14 @@ class Truth:
     def _separation(self, time: float, positions: np.ndarray, in_air) -> None:
         n = len(positions)
         if n >= _NEAR_FROM and self.min_separation_m < _LIST_M - _MARGIN_M:
-            # Only near pairs can lower the minimum: a Verlet list of the pairs within _LIST_M,
-            # rebuilt when a vehicle has moved half the margin; a pair outside it is farther
-            # than _LIST_M - _MARGIN_M, above the minimum already seen.
+            # Only near pairs can lower the minimum: a Verlet list of the pairs within the
+            # minimum so far plus _MARGIN_M (at most _LIST_M), rebuilt when a vehicle has moved
+            # half the margin; until then a pair outside it stays farther than the minimum at
+            # the build, which can only have fallen since.
             if self._built is None or float(((positions - self._built) ** 2).sum(axis=1).max()) > (
                     0.5 * _MARGIN_M) ** 2:
                 self._built = positions.copy()
-                self._near = _pairs_within(positions, _LIST_M)
+                self._near = _pairs_within(positions, min(_LIST_M, self.min_separation_m + _MARGIN_M))
             a, b = self._near
             if in_air is not None:
                 both = in_air[a] & in_air[b]

@@ -293,19 +293,21 @@ class World:
         cid = self.client_id
         get_pose = p.getBasePositionAndOrientation
         get_vel = p.getBaseVelocity
-        rows = []
+        flat: list[float] = []
+        put = flat.extend
         if self.n > _FEW:
             for b in self.bodies:
                 x, q = get_pose(b, cid)
                 v, w = get_vel(b, cid)
-                rows.append(x + q + v + w)
+                put(x), put(q), put(v), put(w)
+            s = np.array(flat).reshape(self.n, 13)
         else:  # one PyBullet call per matrix beats the vectorised formula's twenty numpy calls
             to_matrix = p.getMatrixFromQuaternion
             for b in self.bodies:
                 x, q = get_pose(b, cid)
                 v, w = get_vel(b, cid)
-                rows.append(x + q + v + w + to_matrix(q))
-        s = np.array(rows)
+                put(x), put(q), put(v), put(w), put(to_matrix(q))
+            s = np.array(flat).reshape(self.n, 22)
         self.state = s
         self.positions = s[:, 0:3]
         self.quaternions = s[:, 3:7]
