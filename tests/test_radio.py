@@ -59,6 +59,39 @@ def test_in_order_per_vehicle_by_default_and_reordered_when_configured():
         assert np.all(np.diff([d.delivery_time for d in got]) >= 0)
 
 
+def test_batched_queue_delivers_in_time_order_ties_in_send_order():
+    """Packets queued one batch per send call come out exactly as one queue of single packets
+    would give them: by delivery time, ties in send order, whatever batch they were sent in
+    and however many batches a delivery spans; deliver_arrays() gives the same rows."""
+    for jitter in (0.004, 0.0):  # 0: every packet of a call ties with the others
+        cfg = RadioConfig(latency_s=0.010, jitter_s=jitter, reorder=True, loss_probability=0.1)
+        links = [RadioLink(cfg, 5, np.random.default_rng(4)) for _ in range(2)]
+        rng = np.random.default_rng(5)
+        sent, got, got_arrays = [], [], []
+        t, serial = 0.0, 0
+        for k in range(400):
+            t += float(rng.choice([0.0, 0.001, 0.003]))  # several calls at one time, or close
+            vehicles = rng.integers(0, 5, int(rng.integers(1, 8)))  # repeats: one call, two packets
+            payloads = np.arange(serial, serial + len(vehicles), dtype=float)[:, None]
+            serial += len(vehicles)
+            for link in links:
+                ok = link.send_many(t, vehicles, payloads)
+            sent.extend((float(p[0]), float(t)) for p in payloads[ok])
+            if k % 3 == 0:  # deliveries span several calls' batches
+                got.extend(links[0].deliver(t))
+                d = links[1].deliver_arrays(t)
+                got_arrays.extend(zip(np.asarray(d.payloads)[:, 0].tolist(), d.delivery_time.tolist())
+                                  if len(d) else [])
+        got.extend(links[0].deliver(t + 1.0))
+        d = links[1].deliver_arrays(t + 1.0)
+        got_arrays.extend(zip(np.asarray(d.payloads)[:, 0].tolist(), d.delivery_time.tolist()))
+        assert links[0].in_flight == links[1].in_flight == 0
+        assert sorted(g.payload[0] for g in got) == [s for s, _ in sent]  # each once
+        order = sorted(got, key=lambda g: (g.delivery_time, g.payload[0]))
+        assert [g.payload[0] for g in got] == [g.payload[0] for g in order]
+        assert [(g.payload[0], g.delivery_time) for g in got] == got_arrays
+
+
 def test_loss_fraction():
     p = 0.05
     link = RadioLink(RadioConfig(loss_probability=p), 4, np.random.default_rng(3))

@@ -167,3 +167,27 @@ def test_min_separation_from_near_pairs_equals_the_all_pairs_minimum():
             d = np.linalg.norm(pos[:, None] - pos[None], axis=2)
             best = min(best, d[np.triu_indices(n, 1)].min())
         assert truth.min_separation_m == pytest.approx(best, abs=1e-12)
+
+
+def test_truth_history_keeps_every_record_across_its_preallocated_chunks():
+    """The history is written into preallocated chunks: 5000 records of 3 vehicles (several
+    chunks) come back exactly, in order, every second one when ``history_every`` is 2."""
+    from testbed.truth import Truth
+
+    rng = np.random.default_rng(0)
+    n, k = 3, 5000
+    states = rng.normal(size=(k, n, 13))
+    for every in (1, 2):
+        truth = Truth(tuple("abc"), np.full(3, -50.0), np.full(3, 50.0), history_every=every)
+        for j in range(k):
+            s = states[j]
+            truth.record(j * 0.01, s[:, 0:3], s[:, 3:7], s[:, 7:10], s[:, 10:13])
+        h = truth.history()
+        kept = states[::every]
+        assert len(truth._chunks) > 1  # the records span chunks
+        np.testing.assert_array_equal(h.times, np.arange(0, k, every) * 0.01)
+        np.testing.assert_array_equal(h.positions, kept[:, :, 0:3])
+        np.testing.assert_array_equal(h.quaternions, kept[:, :, 3:7])
+        np.testing.assert_array_equal(h.velocities, kept[:, :, 7:10])
+        np.testing.assert_array_equal(h.angular_velocities, kept[:, :, 10:13])
+        np.testing.assert_array_equal(truth.state().positions, states[-1][:, 0:3])
