@@ -12,9 +12,11 @@ time with the rotor-speed commands of the vehicles (:meth:`World.step`). Per ste
    the rotors' drag torque about body z, and the linear body-frame drag ``-R D R^T v`` at the
    centre of mass. ``rotor_forces = "wrench"`` (the default) applies these forces as their
    resultant force and torque at the centre of mass (identical rigid-body motion, half the
-   PyBullet calls); ``"per_rotor"`` applies each at its point;
-3. steps PyBullet once (no sub-steps), reads the true states, and updates the contact monitor and
-   the :class:`testbed.truth.Truth`.
+   PyBullet calls); ``"per_rotor"`` applies each at its point. Both are given in body axes
+   (``LINK_FRAME``: PyBullet rotates them to the world);
+3. steps PyBullet once (no sub-steps), reads the true states (one pose and one velocity call
+   per vehicle, into one array), and updates the contact monitor and the
+   :class:`testbed.truth.Truth`.
 
 No PyBullet default is left to bend the physics: linear and angular damping are 0 on every
 vehicle; external forces are re-applied every step (PyBullet clears them after each step); gravity
@@ -301,14 +303,13 @@ class World:
                 v, w = get_vel(b, cid)
                 put(x), put(q), put(v), put(w)
             s = np.array(flat).reshape(self.n, 13)
-        else:  # one PyBullet call per matrix beats the vectorised formula's twenty numpy calls
+        else:  # at a few vehicles, PyBullet's matrix read with the state beats numpy
             to_matrix = p.getMatrixFromQuaternion
             for b in self.bodies:
                 x, q = get_pose(b, cid)
                 v, w = get_vel(b, cid)
                 put(x), put(q), put(v), put(w), put(to_matrix(q))
             s = np.array(flat).reshape(self.n, 22)
-        self.state = s
         self.positions = s[:, 0:3]
         self.quaternions = s[:, 3:7]
         self.velocities = s[:, 7:10]
@@ -369,9 +370,11 @@ class World:
 
     # --- contacts ---
     def _contacts_update(self, initial: bool = False) -> None:
-        cid = self.client_id
+        points = p.getContactPoints(physicsClientId=self.client_id)
+        if not points and not self._active:
+            return  # nothing touches and nothing is left to release (flight)
         touching: dict[tuple[int, int], tuple[float, tuple]] = {}
-        for c in p.getContactPoints(physicsClientId=cid):
+        for c in points:
             if c[8] > 1e-4:  # separation distance: a point of the manifold, not yet touching
                 continue
             a, b = c[1], c[2]
