@@ -126,6 +126,7 @@ class Truth:
     _count: int = 0
     _built: np.ndarray | None = None  # positions at the last near-pair list build
     _near: tuple[np.ndarray, np.ndarray] = (np.zeros(0, int), np.zeros(0, int))
+    _all_pairs: tuple[np.ndarray, np.ndarray] | None = None  # (i < j) index pairs, few vehicles
 
     def record(self, time: float, positions, quaternions, velocities, angular_velocities,
                in_air: np.ndarray | None = None) -> None:
@@ -162,7 +163,11 @@ class Truth:
 
     def _separation(self, time: float, positions: np.ndarray, in_air) -> None:
         n = len(positions)
-        if n >= _NEAR_FROM and self.min_separation_m < _LIST_M - _MARGIN_M:
+        if n < _NEAR_FROM:  # every pair, from a fixed index list
+            if self._all_pairs is None:
+                self._all_pairs = np.triu_indices(n, 1)
+            a, b = self._all_pairs
+        elif self.min_separation_m < _LIST_M - _MARGIN_M:
             # Only near pairs can lower the minimum: a Verlet list of the pairs within the
             # minimum so far plus _MARGIN_M (at most _LIST_M), rebuilt when a vehicle has moved
             # half the margin; until then a pair outside it stays farther than the minimum at
@@ -172,31 +177,38 @@ class Truth:
                 self._built = positions.copy()
                 self._near = _pairs_within(positions, min(_LIST_M, self.min_separation_m + _MARGIN_M))
             a, b = self._near
-            if in_air is not None:
-                both = in_air[a] & in_air[b]
-                a, b = a[both], b[both]
-            if len(a) == 0:
-                return
-            d = np.take(positions, a, axis=0) - np.take(positions, b, axis=0)
-            d2 = np.einsum("ij,ij->i", d, d)
-            k = int(np.argmin(d2))
-            i, j, dist = int(a[k]), int(b[k]), float(np.sqrt(d2[k]))
         else:
-            sel = np.arange(n) if in_air is None else np.flatnonzero(in_air)
-            if len(sel) < 2:
-                return
-            p = positions[sel]
-            sq = np.einsum("ij,ij->i", p, p)
-            d2 = sq[:, None] + sq[None, :] - 2.0 * (p @ p.T)  # one matrix product for all pairs
-            np.fill_diagonal(d2, np.inf)
-            k = int(np.argmin(d2))
-            i, j = divmod(k, len(sel))
-            dist = float(np.linalg.norm(p[i] - p[j]))  # exact for the closest pair
-            i, j = int(sel[i]), int(sel[j])
+            self._dense_separation(time, positions, in_air)
+            return
+        if in_air is not None and np.count_nonzero(in_air) < n:
+            both = in_air[a] & in_air[b]
+            a, b = a[both], b[both]
+        if len(a) == 0:
+            return
+        d = np.take(positions, a, axis=0) - np.take(positions, b, axis=0)
+        d2 = np.einsum("ij,ij->i", d, d)
+        k = int(np.argmin(d2))
+        if d2[k] < self.min_separation_m ** 2:
+            self._new_minimum(time, float(np.sqrt(d2[k])), int(a[k]), int(b[k]))
+
+    def _dense_separation(self, time: float, positions: np.ndarray, in_air) -> None:
+        """Every pair by one matrix product (many vehicles, none yet closer than the list)."""
+        sel = np.arange(len(positions)) if in_air is None else np.flatnonzero(in_air)
+        if len(sel) < 2:
+            return
+        p = positions[sel]
+        sq = np.einsum("ij,ij->i", p, p)
+        d2 = sq[:, None] + sq[None, :] - 2.0 * (p @ p.T)
+        np.fill_diagonal(d2, np.inf)
+        i, j = divmod(int(np.argmin(d2)), len(sel))
+        dist = float(np.linalg.norm(p[i] - p[j]))  # exact for the closest pair
         if dist < self.min_separation_m:
-            self.min_separation_m = dist
-            self.min_separation_time = time
-            self.min_separation_pair = (self.names[i], self.names[j])
+            self._new_minimum(time, dist, int(sel[i]), int(sel[j]))
+
+    def _new_minimum(self, time: float, dist: float, i: int, j: int) -> None:
+        self.min_separation_m = dist
+        self.min_separation_time = time
+        self.min_separation_pair = (self.names[i], self.names[j])
 
     def state(self) -> TrueState:
         """The true states after the latest physics step."""

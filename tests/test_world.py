@@ -146,25 +146,29 @@ def test_configuration_errors_name_the_key_and_range():
     w.close()
 
 
-def test_min_separation_from_near_pairs_equals_the_all_pairs_minimum():
-    """Truth keeps the run's minimum separation from a near-pair list from 16 vehicles on: two
-    groups of 15 flying through each other (the closest pairs are far apart at the start) give
-    the brute-force minimum over every pair and step."""
+@pytest.mark.parametrize("n", [6, 30])
+def test_min_separation_from_near_pairs_equals_the_all_pairs_minimum(n):
+    """Truth keeps the run's minimum separation among vehicles in the air from a fixed pair
+    list below 16 vehicles and a near-pair list from 16 on: two groups flying through each
+    other (the closest pairs are far apart at the start), some vehicles on the ground at times,
+    give the brute-force minimum over every airborne pair and step."""
     from testbed.truth import Truth
 
     for seed in range(3):
         rng = np.random.default_rng(seed)
-        n = 30
+        half = n // 2
         truth = Truth(tuple(f"v{i}" for i in range(n)), np.full(3, -50.0), np.full(3, 50.0),
                       history_every=0)
-        pos = np.column_stack([np.repeat([0.0, 4.0], 15), rng.uniform(0, 3, n), rng.uniform(0, 3, n)])
-        vel = np.repeat([[0.01, 0.0, 0.0], [-0.01, 0.0, 0.0]], 15, axis=0)
+        pos = np.column_stack([np.repeat([0.0, 4.0], half), rng.uniform(0, 3, n), rng.uniform(0, 3, n)])
+        vel = np.repeat([[0.01, 0.0, 0.0], [-0.01, 0.0, 0.0]], half, axis=0)
         best = np.inf
-        for _ in range(400):
+        for k in range(400):
             pos = pos + vel + rng.normal(0.0, 0.002, pos.shape)
             z = np.zeros((n, 3))
-            truth.record(0.0, pos, np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)), z, z)
+            in_air = rng.random(n) > 0.3 if k % 2 else np.ones(n, dtype=bool)
+            truth.record(0.0, pos, np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)), z, z, in_air=in_air)
             d = np.linalg.norm(pos[:, None] - pos[None], axis=2)
+            d[~(in_air[:, None] & in_air[None, :])] = np.inf
             best = min(best, d[np.triu_indices(n, 1)].min())
         assert truth.min_separation_m == pytest.approx(best, abs=1e-12)
 
