@@ -244,11 +244,15 @@ class Lab:
         # Samples are in arrival order: the last one of each vehicle is its newest.
         v = s.vehicle
         newer = s.capture_times >= self._g_cap[v]
-        v, rows = v[newer], np.flatnonzero(newer)
-        self._g_pos[v] = s.positions[rows]
-        self._g_quat[v] = s.quaternions[rows]
-        self._g_cap[v] = s.capture_times[rows]
-        self._g_arr[v] = s.arrival_times[rows]
+        if np.count_nonzero(newer) == len(v):  # the usual case: one new frame
+            p, q, cap, arr = s.positions, s.quaternions, s.capture_times, s.arrival_times
+        else:
+            v, rows = v[newer], np.flatnonzero(newer)
+            p, q, cap, arr = s.positions[rows], s.quaternions[rows], s.capture_times[rows], s.arrival_times[rows]
+        self._g_pos[v] = p
+        self._g_quat[v] = q
+        self._g_cap[v] = cap
+        self._g_arr[v] = arr
         self._g_valid[v] = True
 
     def _deliver(self, t: float) -> None:

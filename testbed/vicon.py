@@ -220,6 +220,7 @@ class Vicon:
         # queried (occluded() may be called by anyone) never shifts any other draw
         self._occ_rngs = rng.spawn(self.n_bodies) if config.occlusion_rate_hz > 0.0 else []
         self._next_frame = 0  # index k of the next nominal frame, at k / rate_hz
+        self._rate = float(config.rate_hz)
         self._last_arrival = -math.inf
         self._last_t = -math.inf
         self._queue: deque[ViconSamples] = deque()
@@ -270,7 +271,7 @@ class Vicon:
 
     def due(self, t: float) -> bool:
         """True when :meth:`update` at ``t`` would capture a frame."""
-        return t + _EPS_T >= self.next_frame_time
+        return t + _EPS_T >= self._next_frame / self._rate
 
     def occluded(self, t: float) -> np.ndarray:
         """(N,) bool: which bodies are inside an occlusion burst or a blackout at ``t``.
