@@ -129,8 +129,10 @@ class Truth:
     _all_pairs: tuple[np.ndarray, np.ndarray] | None = None  # (i < j) index pairs, few vehicles
 
     def record(self, time: float, positions, quaternions, velocities, angular_velocities,
-               in_air: np.ndarray | None = None) -> None:
-        """Called by the world after each physics step with the true states."""
+               in_air: np.ndarray | None = None, packed: np.ndarray | None = None) -> None:
+        """Called by the world after each physics step with the true states; ``packed``, if
+        given, is the same states as one (N, >= 13) array whose first columns are position,
+        quaternion, velocity, angular velocity (the world's read buffer: one copy, not four)."""
         self._latest = (time, positions, quaternions, velocities, angular_velocities)
         outside = ((positions < self.room_lo) | (positions > self.room_hi)).any(axis=1)
         if outside.any():
@@ -139,12 +141,13 @@ class Truth:
                 self.room_exits.append(RoomExit(time, self.names[i], tuple(positions[i].tolist())))
         self._outside = outside
         if self.history_every and self._count % self.history_every == 0:
-            self._store(time, positions, quaternions, velocities, angular_velocities)
+            self._store(time, positions, quaternions, velocities, angular_velocities, packed)
         if len(positions) > 1:
             self._separation(time, positions, in_air)
         self._count += 1
 
-    def _store(self, time: float, positions, quaternions, velocities, angular_velocities) -> None:
+    def _store(self, time: float, positions, quaternions, velocities, angular_velocities,
+               packed: np.ndarray | None) -> None:
         """Copy one record into the preallocated history (chunks of about 0.5 MB: no arrays
         made per record)."""
         if not self._chunks or self._fill == len(self._chunk_times[-1]):
@@ -154,10 +157,13 @@ class Truth:
             self._chunk_times.append(np.empty(rows))
             self._fill = 0
         row, k = self._chunks[-1][self._fill], self._fill
-        row[:, 0:3] = positions
-        row[:, 3:7] = quaternions
-        row[:, 7:10] = velocities
-        row[:, 10:13] = angular_velocities
+        if packed is not None:
+            row[:] = packed[:, :13]
+        else:
+            row[:, 0:3] = positions
+            row[:, 3:7] = quaternions
+            row[:, 7:10] = velocities
+            row[:, 10:13] = angular_velocities
         self._chunk_times[-1][k] = time
         self._fill = k + 1
 

@@ -310,6 +310,7 @@ class World:
                 v, w = get_vel(b, cid)
                 put(x), put(q), put(v), put(w), put(to_matrix(q))
             s = np.array(flat).reshape(self.n, 22)
+        self._packed = s
         self.positions = s[:, 0:3]
         self.quaternions = s[:, 3:7]
         self.velocities = s[:, 7:10]
@@ -365,7 +366,7 @@ class World:
         self.accelerations = (self.velocities - prev_v) * self._inv_dt
         airborne = self.positions[:, 2] > self._airborne_z
         self.truth.record(self.time, self.positions, self.quaternions, self.velocities,
-                          self.angular_velocities, in_air=airborne)
+                          self.angular_velocities, in_air=airborne, packed=self._packed)
         self._contacts_update()
 
     # --- contacts ---

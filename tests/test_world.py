@@ -185,7 +185,8 @@ def test_truth_history_keeps_every_record_across_its_preallocated_chunks():
         truth = Truth(tuple("abc"), np.full(3, -50.0), np.full(3, 50.0), history_every=every)
         for j in range(k):
             s = states[j]
-            truth.record(j * 0.01, s[:, 0:3], s[:, 3:7], s[:, 7:10], s[:, 10:13])
+            truth.record(j * 0.01, s[:, 0:3], s[:, 3:7], s[:, 7:10], s[:, 10:13],
+                         packed=s if every == 1 else None)  # the world's packed read, or not
         h = truth.history()
         kept = states[::every]
         assert len(truth._chunks) > 1  # the records span chunks
