@@ -118,7 +118,7 @@ class Aerodynamics:
                        thrusts: np.ndarray) -> np.ndarray | None:
         """(N, 4) factors on the free-air rotor ``thrusts`` (N, 4) N of vehicles at ``positions``
         (N, 3) world m with ``rotations`` (N, 3, 3) body to world; None when every factor is 1."""
-        low = self.ground_effect and bool((positions[:, 2] < self._ge_height + self._reach).any())
+        low = self.ground_effect and np.count_nonzero(positions[:, 2] < self._ge_height + self._reach) > 0
         if not (low or self.downwash):
             return None
         pairs = None

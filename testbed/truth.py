@@ -122,7 +122,7 @@ class Truth:
     _chunks: list[np.ndarray] = field(default_factory=list)  # history, (C, N, 13) each
     _chunk_times: list[np.ndarray] = field(default_factory=list)
     _fill: int = 0  # records in the last chunk
-    _outside: np.ndarray | None = None
+    _outside: np.ndarray | None = None  # who was outside the room at the last record (None: nobody)
     _count: int = 0
     _built: np.ndarray | None = None  # positions at the last near-pair list build
     _near: tuple[np.ndarray, np.ndarray] = (np.zeros(0, int), np.zeros(0, int))
@@ -134,12 +134,15 @@ class Truth:
         given, is the same states as one (N, >= 13) array whose first columns are position,
         quaternion, velocity, angular velocity (the world's read buffer: one copy, not four)."""
         self._latest = (time, positions, quaternions, velocities, angular_velocities)
-        outside = ((positions < self.room_lo) | (positions > self.room_hi)).any(axis=1)
-        if outside.any():
+        out = (positions < self.room_lo) | (positions > self.room_hi)
+        if np.count_nonzero(out):  # (count_nonzero: no reduction machinery on small arrays)
+            outside = out.any(axis=1)
             new = outside if self._outside is None else outside & ~self._outside
             for i in np.flatnonzero(new):
                 self.room_exits.append(RoomExit(time, self.names[i], tuple(positions[i].tolist())))
-        self._outside = outside
+            self._outside = outside
+        else:
+            self._outside = None  # everyone inside
         if self.history_every and self._count % self.history_every == 0:
             self._store(time, positions, quaternions, velocities, angular_velocities, packed)
         if len(positions) > 1:

@@ -341,7 +341,7 @@ class Vicon:
         if cfg.volume_min is not None:
             out = ~np.all((p >= cfg.volume_min) & (p <= cfg.volume_max), axis=1)
             hidden = out if hidden is None else hidden | out
-        if hidden is None or not hidden.any():
+        if hidden is None or not np.count_nonzero(hidden):
             idx = self._all
         else:
             idx = np.flatnonzero(~hidden)

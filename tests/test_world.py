@@ -196,3 +196,17 @@ def test_truth_history_keeps_every_record_across_its_preallocated_chunks():
         np.testing.assert_array_equal(h.velocities, kept[:, :, 7:10])
         np.testing.assert_array_equal(h.angular_velocities, kept[:, :, 10:13])
         np.testing.assert_array_equal(truth.state().positions, states[-1][:, 0:3])
+
+
+def test_room_exit_recorded_once_per_exit_with_its_time_and_position():
+    """A vehicle leaving the room is recorded when it leaves, once per exit (not on every step
+    outside); leaving again after coming back is a new exit; the other vehicle never leaves."""
+    from testbed.truth import Truth
+
+    truth = Truth(("a", "b"), np.array([-1.0, -1.0, 0.0]), np.array([1.0, 1.0, 2.0]), history_every=0)
+    xs = np.concatenate([np.linspace(0.0, 1.5, 16), np.linspace(1.5, 0.0, 16), np.linspace(0.0, -1.5, 16)])
+    z, q = np.zeros((2, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (2, 1))
+    for k, x in enumerate(xs):
+        truth.record(0.1 * k, np.array([[x, 0.0, 1.0], [0.0, 0.5, 1.0]]), q, z, z)
+    assert [(e.vehicle, round(e.time, 6)) for e in truth.room_exits] == [("a", 1.1), ("a", 4.3)]
+    assert truth.room_exits[0].position == pytest.approx((xs[11], 0.0, 1.0))
