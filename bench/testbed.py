@@ -137,24 +137,23 @@ def rotorpy_rtf(n: int, seconds: float) -> tuple[float, float]:
 
 
 def physics_rtf(n: int, seconds: float) -> tuple[float, float]:
-    """PyBullet alone: the same bodies, a resultant force and torque applied (the lab's default
-    wrench mode) and states read every step, no sensors and no onboard software."""
+    """PyBullet alone: the same bodies, a resultant force and torque applied in body axes (the
+    lab's default wrench mode) and states read every step, no sensors and no onboard software."""
     starts, room = _starts(n)
     world = World(WorldConfig(vehicles=starts, room=room))
     try:
         cid = world.client_id
         bodies = world.bodies
-        positions = world.positions.tolist()
         f = world.model.weight_n / 4 * 1.02
         steps = int(round(seconds / world.dt))
         apply_force, apply_torque = p.applyExternalForce, p.applyExternalTorque
         get_pose, get_vel = p.getBasePositionAndOrientation, p.getBaseVelocity
-        wf = p.WORLD_FRAME
+        lf = p.LINK_FRAME
         tm = _Timer().__enter__()
         for _ in range(steps):
-            for b, pos in zip(bodies, positions):
-                apply_force(b, -1, (0.0, 0.0, 4.0 * f), pos, wf, physicsClientId=cid)
-                apply_torque(b, -1, (0.0, 0.0, 0.0), wf, physicsClientId=cid)
+            for b in bodies:
+                apply_force(b, -1, (0.0, 0.0, 4.0 * f), (0.0, 0.0, 0.0), lf, physicsClientId=cid)
+                apply_torque(b, -1, (0.0, 0.0, 0.0), lf, physicsClientId=cid)
             p.stepSimulation(physicsClientId=cid)
             for b in bodies:
                 get_pose(b, physicsClientId=cid)
