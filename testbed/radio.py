@@ -236,7 +236,7 @@ class RadioLink:
         if min(vl) < 0 or max(vl) >= n:
             bad = next(i for i in vl if not 0 <= i < n)
             raise IndexError(f"vehicle {bad} out of range 0..{n - 1}")
-        if np.ndim(t) == 0:
+        if isinstance(t, float) or np.ndim(t) == 0:
             first = last = float(t)
             tl = [first] * k
         else:
@@ -252,14 +252,17 @@ class RadioLink:
         self._last_send = last
         cfg = self.config
         unique = k == 1 or len(set(vl)) == k  # one packet per vehicle (the usual case)
-        if unique:
+        if k == 1:
+            self.sent[vl[0]] += 1
+        elif unique:
             self.sent[v] += 1
         else:
             np.add.at(self.sent, v, 1)
         # fixed draw order per call, lost or not: K loss uniforms, then K jitter uniforms
         u = self._uniforms(2 * k)
         ok = u[:k] >= cfg.loss_probability
-        when = np.array(tl) + cfg.latency_s
+        sent = np.array(tl)
+        when = sent + cfg.latency_s
         if cfg.jitter_s > 0.0:
             when += -cfg.jitter_s + (cfg.jitter_s + cfg.jitter_s) * u[k:]
         faults = self.faults
@@ -289,7 +292,7 @@ class RadioLink:
                 for j in np.flatnonzero(keep):
                     when[j] = max(when[j], self._last_delivery[v[j]])
                     self._last_delivery[v[j]] = when[j]
-        self._queue_batch(v, payloads, np.array(tl), when, None if all_ok else np.flatnonzero(ok))
+        self._queue_batch(v, payloads, sent, when, None if all_ok else np.flatnonzero(ok))
         return ok
 
     def _queue_batch(self, v: np.ndarray, payloads: Sequence[Any], sent: np.ndarray,

@@ -241,6 +241,7 @@ class Vicon:
         self._blackout_lo = float(b[:, 1].min()) if len(b) else math.inf
         self._blackout_hi = float(b[:, 2].max()) if len(b) else -math.inf
         self._all = np.arange(self.n_bodies)
+        self._ones = np.ones(self.n_bodies)
         self._blk_size = max(4, min(256, 4096 // self.n_bodies))  # frames drawn at once
         self._blk_k = self._blk_size
         self._blk: tuple = ()
@@ -327,7 +328,7 @@ class Vicon:
             p = p0 + w * (p - p0)
             q0 = np.asarray(q0, dtype=float)
             # normalised linear interpolation on the shorter arc (normalised with the noise below)
-            q = (1.0 - w) * q0 + np.copysign(w, np.einsum("ij,ij->i", q, q0))[:, None] * q
+            q = (1.0 - w) * q0 + np.copysign(w, np.add.reduce(q * q0, axis=1))[:, None] * q
             t = t_nominal
         self.frames_captured += 1
         lost, jitter, any_dropped, dropped, dp, noise = self._draws()
@@ -355,12 +356,13 @@ class Vicon:
         self._last_arrival = arrival
         # q_measured = q * dq, as dq's right-multiplication matrix on q, then normalised
         qm = np.matmul(noise, q[:, :, None])[:, :, 0]
-        qm /= np.sqrt(np.einsum("ij,ij->i", qm, qm))[:, None]
+        qm /= np.sqrt(np.add.reduce(qm * qm, axis=1, keepdims=True))
         pm = p + dp
         if faults is not None:
             faults.corrupt(t, idx, pm, qm)
         m = len(idx)
-        self._queue.append(ViconSamples(idx, pm, qm, np.full(m, float(t)), np.full(m, arrival)))
+        ones = self._ones[:m]
+        self._queue.append(ViconSamples(idx, pm, qm, ones * float(t), ones * arrival))
         self.samples_published += m
         return m
 
