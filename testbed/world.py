@@ -204,15 +204,16 @@ class World:
         self._drag = np.asarray(self.model.drag_coefficients_n_s_m, dtype=float)
         self._inv_dt = 1.0 / self.dt
         self._airborne_z = self.model.rest_height_m + 0.05
-        # (4, 6) maps to the body wrench [Fx, Fy, Fz, Mx, My, Mz]: rotor thrusts give the
-        # collective force and the roll and pitch moments, squared rotor speeds the drag torque
+        # (11, 6) map of [rotor thrusts (4), squared rotor speeds (4), body velocity (3)] to the
+        # body wrench [Fx, Fy, Fz, Mx, My, Mz]: thrusts give the collective force and the roll
+        # and pitch moments, squared speeds the rotors' drag torque, velocity the linear drag
         alloc = self.model.allocation_matrix
-        self._thrust_map = np.zeros((4, 6))
-        self._thrust_map[:, 2] = alloc[0]
-        self._thrust_map[:, 3:5] = alloc[1:3].T
         self._yaw_map = -self.model.torque_coefficient * np.asarray(self.model.rotor_spins, dtype=float)
-        self._spin_map = np.zeros((4, 6))
-        self._spin_map[:, 5] = self._yaw_map
+        self._wrench_map = np.zeros((11, 6))
+        self._wrench_map[0:4, 2] = alloc[0]
+        self._wrench_map[0:4, 3:5] = alloc[1:3].T
+        self._wrench_map[4:8, 5] = self._yaw_map
+        self._wrench_map[8:11, 0:3] = np.diag(-self._drag)
         self.accelerations = np.zeros((self.n, 3))
         self._read_states()
         room = config.room
@@ -351,9 +352,8 @@ class World:
                 apply_force(b, -1, di, _ORIGIN, lf, cid)
                 apply_torque(b, -1, (0.0, 0.0, qi), lf, cid)
         else:
-            # body wrench [F, M]: rotor thrusts -> (0, 0, sum T, Mx, My), squared speeds -> Mz
-            wrench = thrusts @ self._thrust_map + sq @ self._spin_map
-            wrench[:, :3] -= self._drag * v_body
+            # body wrench [F, M] = [thrusts, squared speeds, body velocity] @ (11, 6) map
+            wrench = np.concatenate((thrusts, sq, v_body), axis=1) @ self._wrench_map
             for b, wi in zip(self.bodies, wrench.tolist()):
                 apply_force(b, -1, wi[:3], _ORIGIN, lf, cid)
                 apply_torque(b, -1, wi[3:], lf, cid)
