@@ -56,7 +56,7 @@ __all__ = ["AIR_DENSITY", "Aerodynamics", "ground_effect_factor", "inflow_thrust
 AIR_DENSITY = 1.225  # kg/m^3, ISA sea level, 15 C
 
 _FWHM = np.sqrt(2.0 * np.log(2.0))  # half-width at half maximum over the Gaussian's sigma
-_MARGIN_M = 0.4  # Verlet-list margin of the pair search, m
+_MARGIN_M = 0.15  # Verlet-list margin of the pair search, m: rebuilt every 7.5 cm moved
 
 
 def ground_effect_factor(model: QuadrotorModel, height_m: np.ndarray) -> np.ndarray:
@@ -159,15 +159,15 @@ class Aerodynamics:
         return up[near], lo[near]
 
     def _pairs(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Pairs a wake may reach now. From 16 vehicles on, a Verlet list: the candidates within
-        a margin, rebuilt (all pairs) when a vehicle has moved half the margin, then checked
-        exactly among themselves each step."""
-        if self.n < 16:
-            return self._near(positions, None, None, 0.0)
+        """Pairs a wake may reach now, from a Verlet list: the candidates within a margin,
+        rebuilt (all pairs) when a vehicle has moved half the margin, then checked exactly
+        among themselves each step (no candidates, as in a spread-out hover: nothing to do)."""
         if self._built is None or float(
                 ((positions - self._built) ** 2).sum(axis=1).max()) > (0.5 * _MARGIN_M) ** 2:
             self._built = positions.copy()
             self._cand = self._near(positions, None, None, _MARGIN_M)
+        if len(self._cand[0]) == 0:
+            return self._cand
         return self._near(positions, *self._cand, 0.0)
 
     def _downwash(self, hubs: np.ndarray, thrusts: np.ndarray, up: np.ndarray,

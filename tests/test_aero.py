@@ -140,18 +140,22 @@ def test_hovering_half_a_metre_under_another_needs_the_documented_extra_thrust()
     assert lab.truth.collisions() == []
 
 
-def test_verlet_pair_list_finds_every_pair_a_dense_search_finds():
-    """From 16 vehicles on the wake pairs come from a Verlet list: over a random walk of a
-    layered swarm the pairs are exactly those of the all-pairs search at every step."""
+@pytest.mark.parametrize("n", [6, 40])
+def test_verlet_pair_list_finds_every_pair_a_dense_search_finds(n):
+    """The wake pairs come from a Verlet list: over a random walk of a layered swarm the pairs
+    are exactly those of the all-pairs search at every step."""
     from testbed.aero import Aerodynamics
 
     rng = np.random.default_rng(7)
-    n = 40
     aero = Aerodynamics(MODEL, n)
-    pos = np.column_stack([rng.uniform(0, 3, n), rng.uniform(0, 3, n), rng.choice([0.8, 1.2, 1.6], n)])
+    side = 3.0 if n > 16 else 0.8
+    pos = np.column_stack([rng.uniform(0, side, n), rng.uniform(0, side, n),
+                           rng.choice([0.8, 1.2, 1.6], n)])
+    found = 0
     for _ in range(300):
         pos += rng.normal(0.0, 0.02, pos.shape)  # up to a few m/s at 240 Hz
         got = set(zip(*(a.tolist() for a in aero._pairs(pos))))
         want = set(zip(*(a.tolist() for a in aero._near(pos, None, None, 0.0))))
         assert got == want
-    assert len(want) > 0
+        found += len(want)
+    assert found > 0
