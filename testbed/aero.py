@@ -165,7 +165,8 @@ class Aerodynamics:
         if self._built is None or float(
                 ((positions - self._built) ** 2).sum(axis=1).max()) > (0.5 * _MARGIN_M) ** 2:
             self._built = positions.copy()
-            self._cand = self._near(positions, None, None, _MARGIN_M)
+            up, lo = self._near(positions, None, None, _MARGIN_M)
+            self._cand = (up[up != lo], lo[up != lo])  # a vehicle is no wake pair of itself
         if len(self._cand[0]) == 0:
             return self._cand
         return self._near(positions, *self._cand, 0.0)

@@ -220,7 +220,8 @@ class Lab:
                 onboard.receive_mocap(arrived.vehicle, arrived.capture_times, arrived.positions,
                                       arrived.quaternions, arrival_times=arrived.arrival_times)
             else:  # the ground forwards each pose the moment it arrives
-                self.mocap_link.send_many(arrived.arrival_times, arrived.vehicle,
+                at = arrived.arrival_times  # in arrival order: one time if first and last agree
+                self.mocap_link.send_many(float(at[0]) if at[0] == at[-1] else at, arrived.vehicle,
                                           _pose_payloads(arrived))
         self._deliver(t)
         gyro, accel = self.imu.measure(world.rotations, world.angular_velocities, world.accelerations)
