@@ -327,10 +327,10 @@ class Lab:
         vel = np.zeros((k, 3)) if velocities is None else np.asarray(velocities, float).reshape(k, 3)
         acc = np.zeros((k, 3)) if accelerations is None else np.asarray(accelerations, float).reshape(k, 3)
         yaw = np.zeros(k) if yaws is None else np.asarray(yaws, dtype=float).reshape(k)
-        if not (np.isfinite(pos).all() and np.isfinite(vel).all() and np.isfinite(acc).all()
-                and np.isfinite(yaw).all()):
+        rows = np.column_stack((pos, vel, acc, yaw))  # the radio payloads, one row a vehicle
+        if not np.isfinite(rows).all():
             raise ValueError("setpoints must be finite numbers")
-        return self.radio.send_many(self.time, idx, np.column_stack((pos, vel, acc, yaw)))
+        return self.radio.send_many(self.time, idx, rows)
 
     # --- what the ground sees ---
     def poses(self) -> GroundPoses:

@@ -280,3 +280,17 @@ def test_lab_configuration_from_a_toml_table_with_errors_naming_the_key():
         from_table(LabConfig, bad, "exp.toml", "lab")
     with pytest.raises(ConfigError, match=r"lab.onboard_mass_scale"):
         from_table(LabConfig, {"onboard_mass_scale": 3.0}, "exp.toml", "lab")
+
+
+def test_non_finite_setpoints_are_refused_before_the_radio():
+    """A NaN or infinite setpoint raises ValueError naming the problem, and nothing leaves the
+    ground; a finite batch (positions, velocities, yaws) goes out, one packet a vehicle."""
+    with _lab([VehicleStart("a", (0, 0, 0)), VehicleStart("b", (1, 0, 0))]) as lab:
+        for bad in (dict(positions=[[0, 0, 1], [np.nan, 0, 1]]),
+                    dict(positions=[[0, 0, 1], [1, 0, 1]], velocities=[[0, 0, np.inf], [0, 0, 0]]),
+                    dict(positions=[[0, 0, 1], [1, 0, 1]], yaws=[0.0, np.nan])):
+            with pytest.raises(ValueError, match="finite"):
+                lab.send_setpoints(**bad)
+        assert lab.radio.sent.sum() == 0
+        lab.send_setpoints([[0, 0, 1], [1, 0, 1]], velocities=[[0.1, 0, 0], [0, 0, 0]], yaws=[0.0, 1.0])
+        np.testing.assert_array_equal(lab.radio.sent, [1, 1])
