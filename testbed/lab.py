@@ -249,7 +249,8 @@ class Lab:
             p, q, cap, arr = s.positions, s.quaternions, s.capture_times, s.arrival_times
         else:
             v, rows = v[newer], np.flatnonzero(newer)
-            p, q, cap, arr = s.positions[rows], s.quaternions[rows], s.capture_times[rows], s.arrival_times[rows]
+            p, q = s.positions[rows], s.quaternions[rows]
+            cap, arr = s.capture_times[rows], s.arrival_times[rows]
         self._g_pos[v] = p
         self._g_quat[v] = q
         self._g_cap[v] = cap

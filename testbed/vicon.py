@@ -370,9 +370,10 @@ class Vicon:
         """This frame's random draws: (frame lost, jitter s, any body dropped, dropped (N,),
         position noise (N, 3) m, attitude noise as right-multiplication matrices (N, 4, 4)).
 
-        Drawn for a block of frames at once, in a fixed order whatever is dropped (so a seed
-        gives one sequence): per frame a frame-loss uniform, a jitter uniform, N dropout
-        uniforms, N x 3 position and N x 3 attitude normals."""
+        Drawn for a block of B frames at once (one generator call per kind, not five per
+        frame), in a fixed order whatever is dropped, so a seed gives one sequence: B
+        frame-loss uniforms, B jitters, B x N dropout uniforms, B x N x 3 position and
+        B x N x 3 attitude normals."""
         k = self._blk_k
         if k == self._blk_size:
             self._refill()
@@ -382,6 +383,8 @@ class Vicon:
         return b[0][k], b[1][k], b[2][k], b[3][k], b[4][k], b[5][k]
 
     def _refill(self) -> None:
+        """Draw the next block of frames (see :meth:`_draws`); the attitude noise becomes the
+        right-multiplication matrices of its quaternions dq, ``q * dq = M(dq) q`` (xyzw)."""
         cfg, rng, n = self.config, self._rng, self.n_bodies
         size = self._blk_size
         lost = rng.random(size) < cfg.frame_loss_probability
