@@ -2,8 +2,9 @@
 
 For 1, 4, 10, 50 and 200 vehicles hovering in the PyBullet lab with everything on (simulated
 VICON at 100 Hz with latency, noise and dropouts; poses forwarded and setpoints streamed at 50 Hz
-over the radio; IMU; onboard estimator, modes and SE(3) controller at 240 Hz, one decision per
-240 Hz physics step; contact monitor; truth recorded every step), it measures:
+over the radio; IMU; onboard software multi-rate as PX4's: estimator, modes and position control
+at 120 Hz, attitude and rate control and mixer at 240 Hz, one decision per 240 Hz physics step;
+contact monitor; truth recorded every step), it measures:
 
 - ``lab``: the Lab as configured by default (wrench force mode, ground effect and downwash,
   accelerometer bias, exact latencies: everything on);
@@ -214,8 +215,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-camera", action="store_true", help="skip the camera variant")
     args = ap.parse_args(argv)
     print(f"real-time factor (simulated s per wall s; in brackets per CPU s of this process), "
-          f"median of {args.repeats} interleaved runs of {args.seconds} s; 240 Hz physics, 240 Hz "
-          "onboard control, 100 Hz VICON, 50 Hz setpoints; ratios are medians of per-run ratios "
+          f"median of {args.repeats} interleaved runs of {args.seconds} s; 240 Hz physics, onboard "
+          "attitude control at 240 Hz and filter at 120 Hz, 100 Hz VICON, 50 Hz setpoints; ratios are medians of per-run ratios "
           "of CPU figures")
     names = ["physics", "lab", "rotorpy"] + ([] if args.no_camera else ["lab_cam"]) + (
         ["lab_per_rotor"] if args.per_rotor else [])
