@@ -358,7 +358,9 @@ def test_written_as_the_run_goes(tmp_path):
 def test_memory_stays_flat_over_a_long_recording(tmp_path):
     """16,000 motion-capture messages (40 s of 4 bodies at 100 Hz, 1.6 MB of records): the
     memory the recorder holds after 10 s and at the end differ by less than 100 kB (the data
-    is on disk, not gathered for the end)."""
+    is on disk, not gathered for the end). A full collection before each mark empties Python's
+    free lists (tuples, floats, lists kept for reuse), which would count as held otherwise."""
+    import gc
     import tracemalloc
 
     q = np.tile([0.0, 0.0, 0.0, 1.0], (4, 1))
@@ -374,6 +376,7 @@ def test_memory_stays_flat_over_a_long_recording(tmp_path):
             rec.record_mocap(PoseSnapshot(p, q, np.full(4, t), np.full(4, t + 0.004), np.ones(4, bool)))
             if k in (999, 3_999):
                 rec.flush()
+                gc.collect()
                 marks.append(tracemalloc.get_traced_memory()[0])
     finally:
         tracemalloc.stop()

@@ -1,12 +1,14 @@
-"""The ROS 2 messages of a run, serialized: built once per topic, refilled for every record.
+"""The ROS 2 messages of a run, serialized: templates built once, refilled for every record.
 
-:class:`Encoder` keeps one message object per topic (the typestore's generated classes: a
-``TransformStamped`` per ``/vicon/`` topic, an ``Odometry`` per truth topic, ...), made when
-the bag opens. A record writes its numbers into that object's fields, serializes it
-(``Typestore.serialize_cdr``) and writes it (rosbags' ``Writer.write``) before the next record
-refills it. So a motion-capture sample costs a few attribute stores, one serialization and one
-write, not a tree of new objects. Topics and types: :mod:`hil.record.messages`. Every time is
-absolute bag ns (the origin included).
+:class:`Encoder` keeps one message object per vehicle and topic (the typestore's generated
+classes: a ``TransformStamped`` per ``/vicon/`` topic, an ``Odometry`` per truth topic, ...),
+made when the bag opens. The messages written every tick (motion capture, ``/tf``, setpoints,
+truth) are queued as rows of numbers, one per message, each under the layout of its message
+(:mod:`hil.record.layout`: the vehicle, or the set of frames or vehicles it holds); :meth:`emit`
+serializes every queued row of a layout at once with numpy and writes all messages (rosbags'
+``Writer.write``) in the order they were recorded. The other messages are serialized when they
+are recorded (``Typestore.serialize_cdr``) and wait in the same queue. Topics and types:
+:mod:`hil.record.messages`. Every time is absolute bag ns (the origin included).
 """
 
 from __future__ import annotations
@@ -19,11 +21,13 @@ from rosbags.typesys.store import Typestore
 
 from hil.record import messages as M
 from hil.record.contents import NORMAL_EVENT_KINDS
+from hil.record.layout import Layout, Plain, layout_of
 
 __all__ = ["Encoder", "to_body"]
 
 NS = M.NS
 Write = Callable[[Any, int, Any], None]
+MAX_LAYOUTS = 256  # layouts of sets of frames or vehicles kept (each seen twice at least)
 
 
 def to_body(q: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -36,12 +40,46 @@ def to_body(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     return out
 
 
+def _tf_paths(at: str = "") -> list[tuple[str, str]]:
+    """The numeric fields of a TransformStamped (under ``at``): stamp, translation, rotation."""
+    return ([(f"{at}header.stamp.sec", "i4"), (f"{at}header.stamp.nanosec", "u4")]
+            + [(f"{at}transform.translation.{c}", "f8") for c in "xyz"]
+            + [(f"{at}transform.rotation.{c}", "f8") for c in "xyzw"])
+
+
+_ODOM_PATHS = ([("header.stamp.sec", "i4"), ("header.stamp.nanosec", "u4")]
+               + [(f"pose.pose.position.{c}", "f8") for c in "xyz"]
+               + [(f"pose.pose.orientation.{c}", "f8") for c in "xyzw"]
+               + [(f"twist.twist.{part}.{c}", "f8") for part in ("linear", "angular") for c in "xyz"])
+
+
+def _joint_paths(j: int) -> list[tuple[str, str]]:
+    """Joint ``j`` of a MultiDOFJointTrajectory's first point: position, yaw (z, w), velocity, acceleration."""
+    at = "points.0."
+    return ([(f"{at}transforms.{j}.translation.{c}", "f8") for c in "xyz"]
+            + [(f"{at}transforms.{j}.rotation.{c}", "f8") for c in "zw"]
+            + [(f"{at}{part}.{j}.linear.{c}", "f8") for part in ("velocities", "accelerations") for c in "xyz"])
+
+
+class _Group:
+    """The queued messages of one layout: their rows and their slots ``[connection, ns, data]``."""
+
+    __slots__ = ("layout", "rows", "slots")
+
+    def __init__(self, layout: Layout | Plain) -> None:
+        self.layout = layout
+        self.rows: list[list] = []
+        self.slots: list[list] = []
+
+
 class Encoder:
     """Fills, serializes and writes the messages of a bag of vehicles ``names`` (see the module
     docstring): ``conns`` maps each topic to its connection, ``write(connection, log ns, data)``
-    is the open ``Writer``'s. ``count`` messages written so far, the latest at ``last_ns``."""
+    is the open ``Writer``'s. ``count`` messages recorded so far (written by :meth:`emit`), the
+    latest at ``last_ns``."""
 
     def __init__(self, store: Typestore, names: Sequence[str], conns: dict[str, Any], write: Write) -> None:
+        self.store = store
         self.ty = ty = store.types
         self._ser = store.serialize_cdr
         self._write = write
@@ -56,22 +94,80 @@ class Encoder:
         self._zero36 = np.zeros(36)
         self.vicon_msgs = [self._stamped(f"vicon/{n}/{n}") for n in names]
         self.vicon_conns = [conns[f"/vicon/{n}/{n}"] for n in names]
-        self.tf_mocap = [self._stamped(n) for n in names]
-        self.tf_truth = [self._stamped(M.TRUTH_PREFIX + n) for n in names]
-        self.tf_msg = ty[M.T_TFMSG]([])
+        self.tf_frames = [self._stamped(n) for n in names] + [self._stamped(M.TRUTH_PREFIX + n) for n in names]
         point = self._traj_point(len(names))
         self.sp_parts = list(zip(point.transforms, point.velocities, point.accelerations))  # per vehicle
-        self.setpoints_msg = self.ty[M.T_TRAJ](self.header(0), list(names), [point])
         self.setpoints_conn = conns[M.TOPIC_SETPOINTS]
         self.odom = [self._odometry(n) for n in names]
         self.odom_conns = [conns.get(f"/truth/{n}/odom") for n in names]
         self.tf_conn = conns[M.TOPIC_TF]
         self.plan_points: list[list] = [[] for _ in names]  # per vehicle: (pose, point) pairs, grown as needed
+        self._out: list[list] = []  # [connection, ns, data] in the order recorded; data None until emit
+        self._groups: dict[tuple, _Group] = {}  # layouts kept
+        self._seen: dict[tuple, int] = {}  # layouts of sets (of frames, of vehicles) seen once
+        self._pending: list[_Group] = []  # groups with queued rows
 
     def put(self, topic: str, ns: int, msg: Any, msgtype: str) -> None:
-        """Serialize ``msg`` and write it on ``topic`` at log time ``ns``."""
-        self._write(self.conns[topic], ns, self._ser(msg, msgtype))
+        """Serialize ``msg`` now and queue it on ``topic`` at log time ``ns``."""
+        self._out.append([self.conns[topic], ns, self._ser(msg, msgtype)])
         self._wrote(1, ns)
+
+    def emit(self) -> None:
+        """Serialize every queued row (a layout at a time) and write every queued message, in order."""
+        for g in self._pending:
+            for slot, data in zip(g.slots, g.layout.pack(g.rows)):
+                slot[2] = data
+            g.rows, g.slots = [], []
+        self._pending = []
+        out, self._out = self._out, []
+        write = self._write
+        for conn, ns, data in out:
+            write(conn, ns, data)
+
+    def _queue(self, key: tuple, conn: Any, ns: int, row: list) -> None:
+        """Queue a message of layout ``key`` (see :meth:`_layout`) on ``conn`` at ``ns``."""
+        g = self._groups.get(key)
+        if g is None:
+            g = self._group(key)
+        if not g.rows:
+            self._pending.append(g)
+        slot = [conn, ns, None]
+        g.rows.append(row)
+        g.slots.append(slot)
+        self._out.append(slot)
+        self.count += 1
+        if ns > self.last_ns:
+            self.last_ns = ns
+
+    def _group(self, key: tuple) -> _Group:
+        """A new group of layout ``key``: kept for a vehicle's topic, and for a set of frames or
+        vehicles seen before (while fewer than MAX_LAYOUTS are kept); else used once (Plain)."""
+        kind, what = key
+        if kind == "vicon":
+            msgtype, template, paths = M.T_TF, self.vicon_msgs[what], _tf_paths()
+        elif kind == "odom":
+            msgtype, template, paths = M.T_ODOM, self.odom[what], _ODOM_PATHS
+        elif kind == "tf":
+            msgtype, template = M.T_TFMSG, self.ty[M.T_TFMSG]([self.tf_frames[i] for i in what])
+            paths = [f for j in range(len(what)) for f in _tf_paths(f"transforms.{j}.")]
+        else:  # "sp": the setpoints of vehicles ``what``
+            point = self.ty["trajectory_msgs/msg/MultiDOFJointTrajectoryPoint"](
+                *([self.sp_parts[i][k] for i in what] for k in range(3)), self.ty["builtin_interfaces/msg/Duration"](0, 0))
+            msgtype = M.T_TRAJ
+            template = self.ty[M.T_TRAJ](self.header(0), [self.names[i] for i in what], [point])
+            paths = [("header.stamp.sec", "i4"), ("header.stamp.nanosec", "u4")]
+            paths += [f for j in range(len(what)) for f in _joint_paths(j)]
+        if kind in ("vicon", "odom"):
+            keep = True
+        else:
+            if len(self._seen) > 16 * MAX_LAYOUTS:
+                self._seen.clear()
+            seen = self._seen[key] = self._seen.get(key, 0) + 1
+            keep = seen >= 2 and len(self._groups) < MAX_LAYOUTS + 2 * len(self.names)
+        if not keep:
+            return _Group(Plain(self.store, msgtype, template, paths))
+        g = self._groups[key] = _Group(layout_of(self.store, msgtype, template, paths))
+        return g
 
     def _wrote(self, k: int, ns: int) -> None:
         self.count += k
@@ -116,10 +212,6 @@ class Encoder:
         v.x, v.y, v.z = p
 
     @staticmethod
-    def _set4(q: Any, p: Sequence[float]) -> None:
-        q.x, q.y, q.z, q.w = p
-
-    @staticmethod
     def _fill(tr: Any, vel: Any, acc: Any, p: Sequence[float], yaw: float, v: Sequence[float],
               a: Sequence[float]) -> None:
         """One joint of a MultiDOFJointTrajectoryPoint: transform, velocity and acceleration twists."""
@@ -136,54 +228,30 @@ class Encoder:
     def vicon(self, rows: Sequence[tuple]) -> None:
         """Samples ``(vehicle index, capture ns, arrival ns, p, q)``, each on its vicon_bridge
         topic, stamped with its capture time and logged at its arrival."""
-        write, ser, stamp, set3, set4 = self._write, self._ser, self._stamp, self._set3, self._set4
+        queue, conns = self._queue, self.vicon_conns
         for i, c, a, p, q in rows:
-            msg = self.vicon_msgs[i]
-            stamp(msg.header, c)
-            set3(msg.transform.translation, p)
-            set4(msg.transform.rotation, q)
-            write(self.vicon_conns[i], a, ser(msg, M.T_TF))
-        if rows:
-            self._wrote(len(rows), max(r[2] for r in rows))
+            queue(("vicon", i), conns[i], a, [*divmod(c, NS), *p, *q])
 
     def tf(self, rows: Sequence[tuple], seen_ns: int) -> None:
         """Samples ``(vehicle index, capture ns, p, q)`` the run saw at ``seen_ns``: one ``/tf``
         (``world`` to ``<name>``, stamped with the capture times) logged then."""
         if not rows:
             return
-        stamp, set3, set4 = self._stamp, self._set3, self._set4
-        tfs = []
-        for i, c, p, q in rows:
-            msg = self.tf_mocap[i]
-            stamp(msg.header, c)
-            set3(msg.transform.translation, p)
-            set4(msg.transform.rotation, q)
-            tfs.append(msg)
-        self.tf_msg.transforms = tfs
-        self._write(self.tf_conn, seen_ns, self._ser(self.tf_msg, M.T_TFMSG))
-        self._wrote(1, seen_ns)
+        row: list = []
+        for _, c, p, q in rows:
+            row += [*divmod(c, NS), *p, *q]
+        self._queue(("tf", tuple(r[0] for r in rows)), self.tf_conn, seen_ns, row)
 
     def setpoints(self, ns: int, idx: Sequence[int], vals: np.ndarray, sent: np.ndarray | None) -> None:
         """The setpoints sent at ``ns`` to vehicles ``idx``: ``vals`` (N, 10) rows of position,
         velocity, acceleration and yaw; ``sent`` (N,) bool: the rows sent (None: all). One
         ``/setpoints`` with one joint per vehicle sent."""
-        rows = vals.tolist()
         if sent is not None:
-            keep = sent.tolist()
-            idx, rows = [i for i, k in zip(idx, keep) if k], [r for r, k in zip(rows, keep) if k]
-        msg, parts, fill = self.setpoints_msg, self.sp_parts, self._fill
-        self._stamp(msg.header, ns)
-        point = msg.points[0]
-        point.transforms, point.velocities, point.accelerations = [], [], []
-        for i, r in zip(idx, rows):
-            tr, vel, acc = parts[i]
-            fill(tr, vel, acc, r[0:3], r[9], r[3:6], r[6:9])
-            point.transforms.append(tr)
-            point.velocities.append(vel)
-            point.accelerations.append(acc)
-        msg.joint_names = [self.names[i] for i in idx]
-        self._write(self.setpoints_conn, ns, self._ser(msg, M.T_TRAJ))
-        self._wrote(1, ns)
+            idx, vals = [i for i, k in zip(idx, sent.tolist()) if k], vals[sent]
+        row, sin, cos = [*divmod(ns, NS)], math.sin, math.cos
+        for r in vals.tolist():
+            row += [*r[0:3], sin(r[9] / 2), cos(r[9] / 2), *r[3:9]]
+        self._queue(("sp", tuple(idx)), self.setpoints_conn, ns, row)
 
     def truth(self, ns: int, idx: Sequence[int], p: np.ndarray, q: np.ndarray, v: Sequence[Sequence[float]],
               w: Sequence[Sequence[float]]) -> None:
@@ -191,27 +259,16 @@ class Encoder:
         angular velocity ``w`` (N, 3) in the body frame (the Odometry's child frame, as ROS has
         it; NaN: not known). Poses with a finite position and quaternion also go on ``/tf`` as
         ``truth/<name>``."""
-        write, ser, stamp, set3, set4, isfinite = self._write, self._ser, self._stamp, self._set3, self._set4, math.isfinite
-        tfs = []
+        queue, conns, isfinite = self._queue, self.odom_conns, math.isfinite
+        stamp = divmod(ns, NS)
+        frames, row, n = [], [], len(self.names)
         for i, pi, qi, vi, wi in zip(idx, p.tolist(), q.tolist(), v, w):
-            msg = self.odom[i]
-            stamp(msg.header, ns)
-            pose, twist = msg.pose.pose, msg.twist.twist
-            set3(pose.position, pi)
-            set4(pose.orientation, qi)
-            set3(twist.linear, vi)
-            set3(twist.angular, wi)
-            write(self.odom_conns[i], ns, ser(msg, M.T_ODOM))
+            queue(("odom", i), conns[i], ns, [*stamp, *pi, *qi, *vi, *wi])
             if all(map(isfinite, pi)) and all(map(isfinite, qi)):
-                tf = self.tf_truth[i]
-                stamp(tf.header, ns)
-                set3(tf.transform.translation, pi)
-                set4(tf.transform.rotation, qi)
-                tfs.append(tf)
-        if tfs:
-            self.tf_msg.transforms = tfs
-            write(self.tf_conn, ns, ser(self.tf_msg, M.T_TFMSG))
-        self._wrote(len(idx) + bool(tfs), ns)
+                frames.append(n + i)
+                row += [*stamp, *pi, *qi]
+        if frames:
+            queue(("tf", tuple(frames)), self.tf_conn, ns, row)
 
     def plan(self, ns: int, i: int, times_ns: Sequence[int], p: Sequence[Sequence[float]],
              v: Sequence[Sequence[float]], a: Sequence[Sequence[float]]) -> None:

@@ -6,8 +6,9 @@ chunks) with rosbags' ``Writer`` (``set_compression``, ``set_custom_data``, ``op
 (:func:`hil.record.messages.topics_of`) and hands the connections and ``Writer.write`` to
 :class:`hil.record.encode.Encoder`, which fills, serializes and writes the messages. Records
 (checked and copied by the recorder) wait in a queue and are written ``BATCH`` at a time: the
-same few functions over and over stay in the CPU's caches, which the run loop's own work
-(physics, solvers) empties between two ticks; a record written alone costs about twice as much.
+messages of one layout are then serialized together with numpy (:mod:`hil.record.layout`), and
+the same few functions over and over stay in the CPU's caches, which the run loop's own work
+(physics, solvers) empties between two ticks.
 Every call is made under ``lock``.
 
 Crash safety: every ``flush_interval_s`` of wall time a flusher thread asks for a flush, and the
@@ -119,6 +120,7 @@ class BagWriter:
         queue, self._queue = self._queue, []
         for write, args in queue:
             write(*args)
+        self.enc.emit()
 
     def write_scene(self, ns: int) -> None:
         """The scene with the current targets on ``/scene`` (nothing without a scene)."""
@@ -190,6 +192,7 @@ class BagWriter:
             last = max(self.enc.last_ns, self.cfg.info_ns)
             end = max(last, ns) if ns is not None else last
             self.enc.run_end(end, outcome, detail)
+            self.enc.emit()
         finally:
             with self._sync_lock:
                 self.writer.close()
