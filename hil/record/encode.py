@@ -61,6 +61,13 @@ def _joint_paths(j: int) -> list[tuple[str, str]]:
             + [(f"{at}{part}.{j}.linear.{c}", "f8") for part in ("velocities", "accelerations") for c in "xyz"])
 
 
+def _yaw_zw(yaw: float) -> tuple[float, float]:
+    """The z and w of the quaternion of a rotation by ``yaw`` rad about z (NaN: not finite)."""
+    if not math.isfinite(yaw):
+        return math.nan, math.nan
+    return math.sin(yaw / 2), math.cos(yaw / 2)
+
+
 class _Group:
     """The queued messages of one layout: their rows and their slots ``[connection, ns, data]``."""
 
@@ -94,9 +101,7 @@ class Encoder:
         self._zero36 = np.zeros(36)
         self.vicon_msgs = [self._stamped(f"vicon/{n}/{n}") for n in names]
         self.vicon_conns = [conns[f"/vicon/{n}/{n}"] for n in names]
-        self.tf_frames = [self._stamped(n) for n in names] + [self._stamped(M.TRUTH_PREFIX + n) for n in names]
-        point = self._traj_point(len(names))
-        self.sp_parts = list(zip(point.transforms, point.velocities, point.accelerations))  # per vehicle
+        self.tf_frames = list(names) + [M.TRUTH_PREFIX + n for n in names]  # /tf child frames: mocap, truth
         self.setpoints_conn = conns[M.TOPIC_SETPOINTS]
         self.odom = [self._odometry(n) for n in names]
         self.odom_conns = [conns.get(f"/truth/{n}/odom") for n in names]
@@ -148,13 +153,11 @@ class Encoder:
         elif kind == "odom":
             msgtype, template, paths = M.T_ODOM, self.odom[what], _ODOM_PATHS
         elif kind == "tf":
-            msgtype, template = M.T_TFMSG, self.ty[M.T_TFMSG]([self.tf_frames[i] for i in what])
+            msgtype, template = M.T_TFMSG, self.ty[M.T_TFMSG]([self._stamped(self.tf_frames[i]) for i in what])
             paths = [f for j in range(len(what)) for f in _tf_paths(f"transforms.{j}.")]
         else:  # "sp": the setpoints of vehicles ``what``
-            point = self.ty["trajectory_msgs/msg/MultiDOFJointTrajectoryPoint"](
-                *([self.sp_parts[i][k] for i in what] for k in range(3)), self.ty["builtin_interfaces/msg/Duration"](0, 0))
             msgtype = M.T_TRAJ
-            template = self.ty[M.T_TRAJ](self.header(0), [self.names[i] for i in what], [point])
+            template = self.ty[M.T_TRAJ](self.header(0), [self.names[i] for i in what], [self._traj_point(len(what))])
             paths = [("header.stamp.sec", "i4"), ("header.stamp.nanosec", "u4")]
             paths += [f for j in range(len(what)) for f in _joint_paths(j)]
         if kind in ("vicon", "odom"):
@@ -248,9 +251,9 @@ class Encoder:
         ``/setpoints`` with one joint per vehicle sent."""
         if sent is not None:
             idx, vals = [i for i, k in zip(idx, sent.tolist()) if k], vals[sent]
-        row, sin, cos = [*divmod(ns, NS)], math.sin, math.cos
+        row = [*divmod(ns, NS)]
         for r in vals.tolist():
-            row += [*r[0:3], sin(r[9] / 2), cos(r[9] / 2), *r[3:9]]
+            row += [*r[0:3], *_yaw_zw(r[9]), *r[3:9]]
         self._queue(("sp", tuple(idx)), self.setpoints_conn, ns, row)
 
     def truth(self, ns: int, idx: Sequence[int], p: np.ndarray, q: np.ndarray, v: Sequence[Sequence[float]],
