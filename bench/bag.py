@@ -201,6 +201,7 @@ class RunCost:
     cpu_inside: float  # in the recorder's calls (main thread) and its flusher thread
     wall_inside: float
     messages: int
+    size: int  # bytes of the bag
 
 
 def run_experiment_cost(name: str, backend: str, tmp: Path) -> RunCost:
@@ -232,12 +233,13 @@ def run_experiment_cost(name: str, backend: str, tmp: Path) -> RunCost:
                 rec.close()
             results.append((time.perf_counter() - w0, time.process_time() - c0,
                             (rec.cpu + _FLUSH_CPU[0]) if rec is not None else 0.0,
-                            rec.inside if rec is not None else 0.0, rec.message_count if rec is not None else 0))
+                            rec.inside if rec is not None else 0.0, rec.message_count if rec is not None else 0,
+                            sum(f.stat().st_size for f in rec.path.iterdir()) if rec is not None else 0))
         finally:
             be.fleet.close()
             be.close()
-    (wp, cp, _, _, _), (wb, cb, ci, wi, n) = results
-    return RunCost(wp, wb, cp, cb, ci, wi, n)
+    (wp, cp, _, _, _, _), (wb, cb, ci, wi, n, size) = results
+    return RunCost(wp, wb, cp, cb, ci, wi, n, size)
 
 
 _FLUSH_CPU = [0.0]
@@ -290,6 +292,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--run", help="also measure on a real run of this experiment")
     ap.add_argument("--backend", default="sim", choices=("sim", "ideal"), help="backend of --run")
+    ap.add_argument("--run-only", action="store_true", help="with --run: only the real run's cost")
     args = ap.parse_args()
     work = workload()
     tmp = Path(tempfile.mkdtemp(prefix="bench-bag-"))
@@ -297,7 +300,7 @@ def main() -> None:
         res: dict[str, list[float]] = {k: [] for k in ("w_ours", "w_base", "r_ours", "r_base", "t_ours", "t_base",
                                                        "loop_plain", "loop_bag", "inside", "size")}
         counts = {}
-        for r in range(args.repeats):
+        for r in range(0 if args.run and args.run_only else args.repeats):
             for key, fn in (("w_ours", write_ours), ("w_base", write_baseline)):
                 p = tmp / f"{key}{r}"
                 w0 = time.process_time()
@@ -316,23 +319,24 @@ def main() -> None:
             res["loop_plain"].append(plain)
             res["loop_bag"].append(with_bag)
             res["inside"].append(inside)
-        med = {k: statistics.median(v) for k, v in res.items()}
-        print(f"workload: 4 bodies x 100 Hz mocap + setpoints to 4 vehicles at 50 Hz, {SECONDS:.0f} s: "
-              f"{counts['w_ours']} messages here (one /setpoints per tick), {counts['w_base']} in the baseline "
-              f"(a setpoint topic per vehicle)")
-        print(f"write  the workload in {med['t_ours']:.2f} s CPU, baseline (plain rosbags) {med['t_base']:.2f} s: "
-              f"{med['t_base'] / med['t_ours']:.2f}x faster (CPU of the process, flusher thread included)")
-        print(f"write  hil.record.bag  {med['w_ours']:10.0f} msg/s   baseline (plain rosbags) {med['w_base']:10.0f} msg/s"
-              f"   ratio {med['w_ours'] / med['w_base']:.2f}x")
-        print(f"read   hil.record.bag  {med['r_ours']:10.0f} msg/s   baseline (AnyReader)     {med['r_base']:10.0f} msg/s"
-              f"   ratio {med['r_ours'] / med['r_base']:.2f}x")
-        print(f"bag size {med['size'] / 1e6:.2f} MB ({med['size'] / counts['w_ours']:.1f} B/msg, zstd chunks)")
-        frac_diff = (med["loop_bag"] - med["loop_plain"]) / med["loop_bag"]
-        frac_in = med["inside"] / med["loop_bag"]
-        print(f"representative loop (ideal backend, 60 s, no planning): {med['loop_plain']:.2f} s CPU without bag, "
-              f"{med['loop_bag']:.2f} s with; recording = {100 * frac_in:.1f} % of the run's CPU "
-              f"(inside recorder calls; {100 * frac_diff:.1f} % by difference), "
-              f"sim speed {SECONDS / med['loop_bag']:.0f}x real time")
+        med = {k: statistics.median(v) for k, v in res.items() if v}
+        if med:
+            print(f"workload: 4 bodies x 100 Hz mocap + setpoints to 4 vehicles at 50 Hz, {SECONDS:.0f} s: "
+                  f"{counts['w_ours']} messages here (one /setpoints per tick), {counts['w_base']} in the baseline "
+                  f"(a setpoint topic per vehicle)")
+            print(f"write  the workload in {med['t_ours']:.2f} s CPU, baseline (plain rosbags) {med['t_base']:.2f} s: "
+                  f"{med['t_base'] / med['t_ours']:.2f}x faster (CPU of the process, flusher thread included)")
+            print(f"write  hil.record.bag  {med['w_ours']:10.0f} msg/s   baseline (plain rosbags) {med['w_base']:10.0f} msg/s"
+                  f"   ratio {med['w_ours'] / med['w_base']:.2f}x")
+            print(f"read   hil.record.bag  {med['r_ours']:10.0f} msg/s   baseline (AnyReader)     {med['r_base']:10.0f} msg/s"
+                  f"   ratio {med['r_ours'] / med['r_base']:.2f}x")
+            print(f"bag size {med['size'] / 1e6:.2f} MB ({med['size'] / counts['w_ours']:.1f} B/msg, zstd chunks)")
+            frac_diff = (med["loop_bag"] - med["loop_plain"]) / med["loop_bag"]
+            frac_in = med["inside"] / med["loop_bag"]
+            print(f"representative loop (ideal backend, 60 s, no planning): {med['loop_plain']:.2f} s CPU without bag, "
+                  f"{med['loop_bag']:.2f} s with; recording = {100 * frac_in:.1f} % of the run's CPU "
+                  f"(inside recorder calls; {100 * frac_diff:.1f} % by difference), "
+                  f"sim speed {SECONDS / med['loop_bag']:.0f}x real time")
         if args.run:
             _time_flushes()
             runs = [run_experiment_cost(args.run, args.backend, tmp) for _ in range(args.repeats)]
@@ -341,7 +345,8 @@ def main() -> None:
                 return statistics.median(getattr(r, key) for r in runs)
 
             shares = [100 * r.cpu_inside / r.cpu_bag for r in runs]
-            print(f"real run {args.run} ({args.backend} backend, {runs[0].messages} messages), per repeat: "
+            print(f"real run {args.run} ({args.backend} backend, {runs[0].messages} messages, bag "
+                  f"{runs[0].size / 1e6:.2f} MB), per repeat: "
                   f"recording {', '.join(f'{x:.2f} %' for x in shares)} of the run's CPU")
             print(f"real run: CPU {m('cpu_plain'):.2f} s without bag, {m('cpu_bag'):.2f} s with; in the recorder "
                   f"{m('cpu_inside'):.3f} s CPU; recording = {statistics.median(shares):.2f} % of the run's CPU "

@@ -175,8 +175,10 @@ class Overlay:
                 levels[k] = 0.15 + 0.45 * share / top
                 cv2.fillPoly(shade, [poly], k + 1, cv2.LINE_AA, _SHIFT)
         if levels.any():  # one blend for every bin: alpha per pixel from the bin it shows
-            alpha = np.concatenate([[0.0], levels])[shade][..., None]
-            img[:] = (img * (1 - alpha) + _BIN * alpha).round().astype(np.uint8)
+            x, y, w, h = cv2.boundingRect(shade)  # only where a bin is: the floor's part of the image
+            roi = img[y:y + h, x:x + w]
+            alpha = np.concatenate([[0.0], levels])[shade[y:y + h, x:x + w]][..., None]
+            roi[:] = (roi * (1 - alpha) + _BIN * alpha).round().astype(np.uint8)
         for k, poly in enumerate(polys):
             if poly is None:
                 continue

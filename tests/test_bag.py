@@ -300,10 +300,10 @@ def test_second_reader_mcap_ros2_decodes_every_message(flight):
                          q.accelerations[j].linear.x, q.accelerations[j].linear.y, q.accelerations[j].linear.z]
                         for q, j in sps])
         np.testing.assert_array_equal(got, np.array([w[1][:9] for w in flown.setpoints[n]]))
-        tru = seen[f"/truth/{n}/odom"]  # nav_msgs/Odometry
-        np.testing.assert_array_equal([[m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z]
-                                       for _, m in tru], [w[1] for w in flown.truth[n]])
-        assert all(m.child_frame_id == f"truth/{n}" for _, m in tru)
+        tru = [t for _, m in seen["/tf"] for t in m.transforms if t.child_frame_id == f"truth/{n}"]
+        np.testing.assert_array_equal([[t.transform.translation.x, t.transform.translation.y,
+                                        t.transform.translation.z] for t in tru], [w[1] for w in flown.truth[n]])
+        assert f"/truth/{n}/odom" not in seen  # truth poses without velocities: on /tf only
         st = [s for _, m in seen["/diagnostics"] for s in m.status if s.name == n]
         assert [{kv.key: kv.value for kv in s.values}["mode"] for s in st] == [s.mode for _, s in flown.statuses[n]]
         assert [s.level for s in st] == [0 if s.healthy else 1 for _, s in flown.statuses[n]]
@@ -597,7 +597,8 @@ def _standard_types_for_viewers(file: Path, names, exp) -> None:
     """The independent reader (``mcap`` + ``mcap_ros2.decoder``) finds what Foxglove and RViz
     draw: /tf (TFMessage: world to each vehicle, truth under truth/), the /scene MarkerArray
     (room, bars, clearance, bins shaded by pi, targets moved to each PSG iteration's bins),
-    a nav_msgs/Path per vehicle, /diagnostics, /rosout, nav_msgs/Odometry."""
+    a nav_msgs/Path per vehicle, /diagnostics, /rosout (nav_msgs/Odometry for truth given with
+    velocities: tests/test_bag_layout.py)."""
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
@@ -611,7 +612,8 @@ def _standard_types_for_viewers(file: Path, names, exp) -> None:
                 frames |= {(t.header.frame_id, t.child_frame_id) for t in msg.transforms}
     assert types["/tf"] == "tf2_msgs/msg/TFMessage" and types["/scene"] == "visualization_msgs/msg/MarkerArray"
     assert all(types[f"/{n}/plan"] == "nav_msgs/msg/Path" for n in names)
-    assert all(types[f"/truth/{n}/odom"] == "nav_msgs/msg/Odometry" for n in names)
+    # truth poses are on /tf (below); an Odometry only where the run gives velocities (C does not)
+    assert all(types.get(f"/truth/{n}/odom", "nav_msgs/msg/Odometry") == "nav_msgs/msg/Odometry" for n in names)
     assert types["/diagnostics"] == "diagnostic_msgs/msg/DiagnosticArray"
     assert types.get("/rosout", "rcl_interfaces/msg/Log") == "rcl_interfaces/msg/Log"  # none: no event in this run
     assert {("world", n) for n in names} | {("world", f"truth/{n}") for n in names} <= frames

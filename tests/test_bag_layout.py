@@ -162,3 +162,36 @@ def test_every_batched_type_has_a_layout_and_a_field_found_twice_falls_back():
         assert [bytes(b) for b in lay.pack(rows)] == Plain(STORE, msgtype, template, paths).pack(rows)
     twice = tf + [("transform.translation.x", "f8")]
     assert isinstance(layout_of(STORE, M.T_TF, enc.vicon_msgs[0], twice), Plain)
+
+
+def test_truth_with_velocities_on_odometry_and_poses_alone_on_tf(tmp_path):
+    """Truth given with velocities goes on ``/truth/<name>/odom`` (twist in the body frame) and
+    comes back in the world frame; truth poses alone go on ``/tf`` only (no Odometry of NaNs);
+    read_bag merges both into one stream in time order, and the mcap reader finds them there."""
+    from mcap.reader import make_reader
+
+    from hil.record.bag import BagRecorder, read_bag
+
+    names = ("cf1", "cf2")
+    yaw = np.pi / 2  # body x is world y
+    q = np.tile([0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)], (2, 1))
+    v = np.array([[1.0, 0.0, 0.0], [0.0, 0.5, 0.25]])
+    w = np.array([[0.0, 0.0, 0.3], [0.1, 0.0, 0.0]])
+    with BagRecorder(tmp_path / "b", names, simulated=True, handle_signals=False, project_version="test") as rec:
+        for k in range(6):
+            p = np.array([[0.1 * k, 0.0, 1.0], [0.0, 0.2 * k, 1.0]])
+            if k % 2:
+                rec.record_truth(0.02 * k, names, p, q, velocities=v, angular_velocities=w)
+            else:
+                rec.record_truth(0.02 * k, names, p, q)
+    bag = read_bag(tmp_path / "b")
+    assert bag.counts["/truth/cf1/odom"] == 3 and bag.counts["/tf"] == 6
+    tr = bag.truth["cf1"]
+    np.testing.assert_allclose(tr.times, 0.02 * np.arange(6), atol=5e-10)
+    np.testing.assert_array_equal(tr.positions[:, 0], 0.1 * np.arange(6))
+    assert np.isnan(tr.velocities[0::2]).all()
+    np.testing.assert_allclose(tr.velocities[1::2], np.tile(v[0], (3, 1)), atol=1e-15)
+    np.testing.assert_allclose(bag.truth["cf2"].angular_velocities[1::2], np.tile(w[1], (3, 1)), atol=1e-15)
+    with open(tmp_path / "b" / "b.mcap", "rb") as f:
+        topics = [c.topic for _, c, _ in make_reader(f).iter_messages()]
+    assert topics.count("/truth/cf2/odom") == 3

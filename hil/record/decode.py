@@ -88,17 +88,25 @@ class _Decoder:
                        bool(m.simulated), tuple(m.vehicles), float(m.clock_step_s), self.origin,
                        self.s(_ns(m.header.stamp)))
 
-    def seen_times(self) -> dict[str, dict[int, int]]:
-        """Per vehicle: capture ns -> the log ns of the first ``/tf`` that held the sample."""
-        out: dict[str, dict[int, int]] = {}
+    def tf(self) -> tuple[dict[str, dict[int, int]], dict[str, list]]:
+        """From ``/tf``: per vehicle, capture ns -> the log ns of the first ``/tf`` that held the
+        sample; and per vehicle, its truth poses ``(stamp ns, p, q)`` (``truth/<name>`` frames)."""
+        seen: dict[str, dict[int, int]] = {}
+        truth: dict[str, list] = {}
         c = self.conns.get(M.TOPIC_TF)
         if c is None or not self.need(c, M.T_TFMSG):
-            return out
+            return seen, truth
+        cut = len(M.TRUTH_PREFIX)
         for log_ns, m in zip(c.stamps, self.msgs(c)):
             for tf in m.transforms:
-                if not tf.child_frame_id.startswith(M.TRUTH_PREFIX):
-                    out.setdefault(tf.child_frame_id, {}).setdefault(_ns(tf.header.stamp), int(log_ns))
-        return out
+                child = tf.child_frame_id
+                if child.startswith(M.TRUTH_PREFIX):
+                    tr = tf.transform
+                    truth.setdefault(child[cut:], []).append(
+                        (_ns(tf.header.stamp), _xyz(tr.translation), _xyzw(tr.rotation)))
+                else:
+                    seen.setdefault(child, {}).setdefault(_ns(tf.header.stamp), int(log_ns))
+        return seen, truth
 
     def mocap(self, c: Any, name: str, seen: dict[int, int]) -> MocapStream:
         ms = self.msgs(c)
@@ -155,19 +163,28 @@ class _Decoder:
             out.append(PlannedTrajectory(self.s(t0), name, times, p, v, a))
         return out
 
-    def truth(self, c: Any, name: str) -> TruthStream:
-        ms = self.msgs(c)
-        p = np.array([_xyz(m.pose.pose.position) for m in ms], float).reshape(-1, 3)
-        q = np.array([_xyzw(m.pose.pose.orientation) for m in ms], float).reshape(-1, 4)
-        vb = np.array([_xyz(m.twist.twist.linear) for m in ms], float).reshape(-1, 3)
-        wb = np.array([_xyz(m.twist.twist.angular) for m in ms], float).reshape(-1, 3)
+    def truth(self, name: str, c: Any | None, poses: list) -> TruthStream:
+        """One vehicle's truth: its Odometry on ``c`` (velocities) and its ``/tf`` ``poses``
+        (stamp ns, p, q; no velocities) at the times no Odometry has, in time order."""
+        ms = self.msgs(c) if c is not None else []
+        stamps = [_ns(m.header.stamp) for m in ms]
+        have = set(stamps)
+        extra = [e for e in poses if e[0] not in have]
+        stamps += [e[0] for e in extra]
+        p = np.array([_xyz(m.pose.pose.position) for m in ms] + [e[1] for e in extra], float).reshape(-1, 3)
+        q = np.array([_xyzw(m.pose.pose.orientation) for m in ms] + [e[2] for e in extra], float).reshape(-1, 4)
+        nan3 = [[math.nan] * 3] * len(extra)
+        vb = np.array([_xyz(m.twist.twist.linear) for m in ms] + nan3, float).reshape(-1, 3)
+        wb = np.array([_xyz(m.twist.twist.angular) for m in ms] + nan3, float).reshape(-1, 3)
+        order = np.argsort(np.asarray(stamps, dtype=np.int64), kind="stable")
+        p, q, vb, wb = p[order], q[order], vb[order], wb[order]
         ok = np.all(np.isfinite(q), axis=1) & (np.linalg.norm(np.nan_to_num(q), axis=1) > 0)
-        r = np.full((len(ms), 3, 3), np.nan)
+        r = np.full((len(stamps), 3, 3), np.nan)
         if ok.any():
             r[ok] = quat_to_matrix(q[ok])
         v = np.einsum("nij,nj->ni", r, vb)  # the twist is in the body frame: back to the world
         w = np.einsum("nij,nj->ni", r, wb)
-        return TruthStream(name, self.sec([_ns(m.header.stamp) for m in ms]), p, q, v, w)
+        return TruthStream(name, self.sec(np.asarray(stamps, dtype=np.int64)[order]), p, q, v, w)
 
     def statuses(self, c: Any) -> dict[str, list]:
         out: dict[str, list] = {}
@@ -197,7 +214,8 @@ def decode(root: Path, conns: dict, store: Typestore, custom: dict[str, str], co
     truth: dict[str, TruthStream] = {}
     contacts: list[Contact] = []
     vicon: dict[str, list] = {}
-    seen = d.seen_times()
+    seen, truth_tf = d.tf()
+    odom: dict[str, Any] = {}
     for t, c in conns.items():
         if t in skipped or t in (M.TOPIC_INFO, M.TOPIC_TF) or t in _VIEWER_ONLY:
             continue
@@ -215,7 +233,7 @@ def decode(root: Path, conns: dict, store: Typestore, custom: dict[str, str], co
         elif t == M.TOPIC_SETPOINTS and d.need(c, M.T_TRAJ):
             setpoints.update(d.merged_setpoints(c))
         elif tm and d.need(c, M.T_ODOM):
-            truth[tm.group(1)] = d.truth(c, tm.group(1))
+            odom[tm.group(1)] = c
         elif t == M.TOPIC_END and d.need(c, M.T_RUN_END):
             if c.raws:
                 m = d.msgs(c)[-1]
@@ -246,6 +264,8 @@ def decode(root: Path, conns: dict, store: Typestore, custom: dict[str, str], co
         for segment, c in segs:
             name = subject if len(segs) == 1 else f"{subject}_{segment}"
             mocap[name] = d.mocap(c, name, seen.get(name, {}))
+    for name in list(odom) + [n for n in truth_tf if n not in odom]:
+        truth[name] = d.truth(name, odom.get(name), truth_tf.get(name, []))
     psg.sort(key=lambda x: (x.time, x.iteration))
     plans.sort(key=lambda p: p.time)
     safety.sort(key=lambda es: es[0].time)

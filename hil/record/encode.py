@@ -256,20 +256,25 @@ class Encoder:
             row += [*r[0:3], *_yaw_zw(r[9]), *r[3:9]]
         self._queue(("sp", tuple(idx)), self.setpoints_conn, ns, row)
 
-    def truth(self, ns: int, idx: Sequence[int], p: np.ndarray, q: np.ndarray, v: Sequence[Sequence[float]],
-              w: Sequence[Sequence[float]]) -> None:
+    def truth(self, ns: int, idx: Sequence[int], p: np.ndarray, q: np.ndarray, v: Sequence[Sequence[float]] | None,
+              w: Sequence[Sequence[float]] | None) -> None:
         """Ground truth of vehicles ``idx``: ``p`` (N, 3) m, ``q`` (N, 4) xyzw, velocity ``v`` and
         angular velocity ``w`` (N, 3) in the body frame (the Odometry's child frame, as ROS has
-        it; NaN: not known). Poses with a finite position and quaternion also go on ``/tf`` as
-        ``truth/<name>``."""
+        it; NaN: not known; None: neither given). Poses with a finite position and quaternion go
+        on ``/tf`` as ``truth/<name>``; a ``/truth/<name>/odom`` is written when a velocity was
+        given (or the pose is not finite: nothing is lost), so a pose is not written twice."""
         queue, conns, isfinite = self._queue, self.odom_conns, math.isfinite
         stamp = divmod(ns, NS)
+        unknown = [math.nan] * 3
         frames, row, n = [], [], len(self.names)
-        for i, pi, qi, vi, wi in zip(idx, p.tolist(), q.tolist(), v, w):
-            queue(("odom", i), conns[i], ns, [*stamp, *pi, *qi, *vi, *wi])
-            if all(map(isfinite, pi)) and all(map(isfinite, qi)):
+        for k, (i, pi, qi) in enumerate(zip(idx, p.tolist(), q.tolist())):
+            pose_ok = all(map(isfinite, pi)) and all(map(isfinite, qi))
+            if pose_ok:
                 frames.append(n + i)
                 row += [*stamp, *pi, *qi]
+            if v is not None or w is not None or not pose_ok:
+                vi, wi = (unknown if v is None else v[k]), (unknown if w is None else w[k])
+                queue(("odom", i), conns[i], ns, [*stamp, *pi, *qi, *vi, *wi])
         if frames:
             queue(("tf", tuple(frames)), self.tf_conn, ns, row)
 

@@ -16,7 +16,8 @@ the bag) only for what no standard type holds. Topics (``data/msgs/README.md`` h
 - ``/diagnostics`` ``diagnostic_msgs/DiagnosticArray`` (each vehicle's link and health),
   ``/rosout`` ``rcl_interfaces/Log`` (events, readable), ``/scene``
   ``visualization_msgs/MarkerArray`` (:mod:`hil.record.scene`);
-- ``/truth/<name>/odom`` ``nav_msgs/Odometry`` (twist in the child frame, as ROS has it);
+- ``/truth/<name>/odom`` ``nav_msgs/Odometry`` (twist in the child frame, as ROS has it), for
+  truth given with velocities; a truth pose without them is on ``/tf`` only (``truth/<name>``);
 - ``fft_msgs``: ``/run/info`` (``RunInfo``), ``/run/end`` (``RunEnd``), ``/guidance/psg``
   (``PsgDecision``), ``/events/safety`` (``SafetyEvent``: kind, data, source, for a replay),
   ``/events/infeasible`` (``InfeasibleEvent``), ``/truth/contacts`` (``Contact``).

@@ -284,8 +284,9 @@ class BagRecorder:
                      angular_velocities: np.ndarray | None = None, contacts: Iterable[Contact | dict] = ()) -> None:
         """Record the simulator's ground truth at ``time_s`` for the vehicles ``names`` (rows):
         ``positions`` (N, 3) m, ``quaternions`` (N, 4) xyzw, ``velocities`` and
-        ``angular_velocities`` (N, 3) m/s and rad/s, world frame. What is not given is logged as
-        NaN (not known). Only for a recorder made with ``simulated=True``."""
+        ``angular_velocities`` (N, 3) m/s and rad/s, world frame. Poses go on ``/tf``
+        (``truth/<name>``), with the velocities on ``/truth/<name>/odom`` when any is given (what
+        is not given is logged as NaN: not known). Only for a recorder made with ``simulated=True``."""
         if not self._simulated:
             raise BagError(f"{self._path}: ground truth recorded in a bag of a non-simulated run")
         labels = tuple(names)
@@ -293,11 +294,10 @@ class BagRecorder:
         n = len(labels)
         p = as_array(positions, n, 3)  # copies: written later
         q = np.full((n, 4), math.nan) if quaternions is None else as_array(quaternions, n, 4)
-        v = w = [[math.nan] * 3] * n
-        if velocities is not None:  # the Odometry's twist is in the body frame
-            v = to_body(q, as_array(velocities, n, 3)).tolist()
-        if angular_velocities is not None:
-            w = to_body(q, as_array(angular_velocities, n, 3)).tolist()
+        v = w = None  # the Odometry's twist is in the body frame
+        if velocities is not None or angular_velocities is not None:
+            v, w = ([[math.nan] * 3] * n if a is None else to_body(q, as_array(a, n, 3)).tolist()
+                    for a in (velocities, angular_velocities))
         cs = self._contacts(contacts)
         ns = self._ns(time_s)
 
