@@ -27,6 +27,7 @@ import shutil
 import statistics
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -226,13 +227,14 @@ def run_experiment_cost(name: str, backend: str, tmp: Path) -> RunCost:
                                                  clock=be.fleet.clock, clock_step_s=be.fleet.clock.dt,
                                                  handle_signals=False, scene=scene_of(exp)))
                 fleet = rec.watch(be.fleet)
-            _FLUSH_CPU[0] = 0.0
             w0, c0 = time.perf_counter(), time.process_time()
             run_experiment(exp, fleet, truth=be.truth, recorder=rec)
+            flusher = 0.0
             if rec is not None:
+                flusher = _flusher_cpu(rec)  # before close() ends the thread
                 rec.close()
             results.append((time.perf_counter() - w0, time.process_time() - c0,
-                            (rec.cpu + _FLUSH_CPU[0]) if rec is not None else 0.0,
+                            (rec.cpu + flusher) if rec is not None else 0.0,
                             rec.inside if rec is not None else 0.0, rec.message_count if rec is not None else 0,
                             sum(f.stat().st_size for f in rec.path.iterdir()) if rec is not None else 0))
         finally:
@@ -242,23 +244,13 @@ def run_experiment_cost(name: str, backend: str, tmp: Path) -> RunCost:
     return RunCost(wp, wb, cp, cb, ci, wi, n, size)
 
 
-_FLUSH_CPU = [0.0]
-
-
-def _time_flushes() -> None:
-    """Add the CPU time of every BagWriter.flush (the flusher thread's work) to _FLUSH_CPU."""
-    from hil.record import writer
-
-    flush = writer.BagWriter.flush
-
-    def timed(self, *args, **kwargs):
-        c0 = time.thread_time()
-        try:
-            return flush(self, *args, **kwargs)
-        finally:
-            _FLUSH_CPU[0] += time.thread_time() - c0
-
-    writer.BagWriter.flush = timed
+def _flusher_cpu(rec) -> float:
+    """CPU seconds of the recorder's flusher thread so far (its flushes when no record came for
+    an interval, and its fsyncs); the flushes made inside record calls are in those calls' time."""
+    for th in threading.enumerate():
+        if th.name == f"bag flusher {rec.path.name}" and th.ident is not None:
+            return time.clock_gettime(time.pthread_getcpuclockid(th.ident))
+    return 0.0
 
 
 class _TimedRecorder:
@@ -338,7 +330,6 @@ def main() -> None:
                   f"(inside recorder calls; {100 * frac_diff:.1f} % by difference), "
                   f"sim speed {SECONDS / med['loop_bag']:.0f}x real time")
         if args.run:
-            _time_flushes()
             runs = [run_experiment_cost(args.run, args.backend, tmp) for _ in range(args.repeats)]
 
             def m(key):

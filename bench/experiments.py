@@ -48,10 +48,11 @@ def timed(name: str, backend: str, damage_fraction: float = 0.0, **outputs) -> t
     if outputs:
         exp = exp.with_outputs(**outputs)
     with tempfile.TemporaryDirectory() as d:
-        t0, c0 = time.perf_counter(), _cpu()
+        t0, c0, k0 = time.perf_counter(), _cpu(), _cpu(children_only=True)
         report = execute(exp, backend, Path(d))
         wall = time.perf_counter() - t0
         report["cpu_s"] = _cpu() - c0  # this process's threads and its children (ffmpeg)
+        report["children_cpu_s"] = _cpu(children_only=True) - k0  # the video encoder's process
     return wall, report["duration_s"], report
 
 
@@ -80,11 +81,11 @@ def frame_costs(name: str) -> tuple[float, float]:
         be.close()
 
 
-def _cpu() -> float:
+def _cpu(children_only: bool = False) -> float:
     """CPU seconds of this process (every thread) and of its finished children (the encoder):
     on a shared machine a steadier measure of what the run costs than the wall clock."""
     own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+    return (0.0 if children_only else own.ru_utime + own.ru_stime) + kids.ru_utime + kids.ru_stime
 
 
 def main() -> None:
@@ -112,12 +113,14 @@ def main() -> None:
     print(f"{'experiment':24s} {'backend':7s} {'wall s':>8s} {'sim s':>8s} {'RTF':>6s}  result")
     for key in chosen:
         name, backend = cases[key]
-        walls, sims, cpus = [], [], []
+        walls, sims, cpus, draw_cpus, enc_cpus = [], [], [], [], []
         for _ in range(args.repeats):
             wall, sim, rep = timed(name, backend, 0.2 if key == "d-damage" else 0.0)
             walls.append(wall)
             sims.append(sim)
             cpus.append(rep["cpu_s"])
+            draw_cpus.append(rep.get("pictures_cpu_s", 0.0))
+            enc_cpus.append(rep["children_cpu_s"])
         w, s = statistics.median(walls), statistics.median(sims)
         extra = (f"hellinger {rep['hellinger'][0]:.3f} -> {rep['hellinger'][-1]:.3f}, "
                  f"transitions {rep['transitions'][0]} -> {rep['transitions'][-1]}, "
@@ -135,6 +138,7 @@ def main() -> None:
             no_pics = statistics.median(r[0] for r in runs)
             cpu_with = statistics.median(cpus)
             cpu_without = statistics.median(r[2]["cpu_s"] for r in runs)
+            drawing, encoder = statistics.median(draw_cpus), statistics.median(enc_cpus)
             print(f"{'  C without pictures':24s} {backend:7s} {no_pics:8.1f} {s:8.1f} "
                   f"{s / no_pics:6.2f}  pictures ({rep.get('video_size')} video of "
                   f"{rep.get('video_frames')} frames at {rep.get('video_speed')}x, "
@@ -142,6 +146,10 @@ def main() -> None:
                   f"CPU {100 * (cpu_with - cpu_without) / cpu_with:.0f} % ({cpu_with:.1f} s against "
                   f"{cpu_without:.1f} s, encoder included) of the run; drawing in the run's "
                   f"thread {rep.get('pictures_wall_s')} s ({100 * rep.get('pictures_wall_s', 0) / w:.0f} % of its wall)")
+            print(f"{'  pictures CPU, measured':24s} drawing in the run's thread {drawing:.2f} s "
+                  f"({100 * drawing / cpu_with:.1f} % of the run's CPU), encoder process (ffmpeg) {encoder:.2f} s "
+                  f"({100 * encoder / cpu_with:.1f} %): {100 * (drawing + encoder) / cpu_with:.1f} % together "
+                  f"(medians; the encoder's feeding thread is in the difference above)")
             rendered, drawn = frame_costs(name)
             print(f"{'  one 1280x720 frame':24s} rendered by TinyRenderer {1000 * rendered:.0f} ms, "
                   f"drawn {1000 * drawn:.1f} ms (x{rendered / drawn:.0f} faster)")

@@ -99,6 +99,7 @@ class Overlay:
         h = camera.config.height
         self.thick = max(1, round(h / 480))
         self.font = max(0.4, h / 1600.0)
+        self._shape: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     # ----------------------------------------------------------------- projection helpers
     def _project(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -249,6 +250,17 @@ class Overlay:
                 col = tuple(int(c) for c in self.colours[i % len(self.colours)])
                 cv2.polylines(img, [pts], False, col, thick or self.thick, cv2.LINE_AA, _SHIFT)
 
+    def _body_shape(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A vehicle in its body frame (m): the rotor hubs (4, 3), a propeller disc about its hub
+        (16, 3), and its floor shadow's rim about the centre (20, 2); computed once."""
+        if self._shape is None:
+            a = np.radians(45.0 + 90.0 * np.arange(4))
+            rotors = self.arm * np.column_stack([np.cos(a), np.sin(a), np.zeros(4)])
+            ring = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+            disc = self.prop * np.column_stack([np.cos(ring), np.sin(ring), np.zeros(16)])
+            self._shape = (rotors, disc, self._circle(np.zeros(2), self.arm + self.prop, 20))
+        return self._shape
+
     def draw_vehicles(self, img: np.ndarray, positions: np.ndarray, quaternions: np.ndarray,
                       labels: bool = True, only: np.ndarray | None = None) -> None:
         """The vehicles at ``positions`` (N, 3) m with attitudes ``quaternions`` (N, 4) xyzw,
@@ -261,16 +273,11 @@ class Overlay:
         if not order:
             return
         rot = _rotations(quat[order])  # (K, 3, 3)
-        a = np.radians(45.0 + 90.0 * np.arange(4))
-        rotors = self.arm * np.column_stack([np.cos(a), np.sin(a), np.zeros(4)])  # body frame
-        ring = np.linspace(0, 2 * np.pi, 16, endpoint=False)
-        disc = self.prop * np.column_stack([np.cos(ring), np.sin(ring), np.zeros(16)])
+        rotors, disc, rim = self._body_shape()
         centres = pos[order]
         hubs = centres[:, None] + np.einsum("kij,rj->kri", rot, rotors)  # (K, 4, 3)
         discs = hubs[:, :, None] + np.einsum("kij,pj->kpi", rot, disc)[:, None]  # (K, 4, 16, 3)
-        shadow = np.concatenate([centres[:, None, :2] + self._circle(np.zeros(2), self.arm + self.prop,
-                                                                     20)[None],
-                                 np.full((len(order), 20, 1), 0.002)], axis=2)
+        shadow = np.concatenate([centres[:, None, :2] + rim[None], np.full((len(order), 20, 1), 0.002)], axis=2)
         ground = centres * np.array([1, 1, 0]) + np.array([0, 0, 0.002])
         k = len(order)
         parts = (centres, ground, hubs, discs, shadow)
@@ -282,6 +289,7 @@ class Overlay:
         # integer pixels and visibility once for all vehicles; the loop only draws
         c_px, g_px, h_px, d_px, s_px = (_pt(a) for a in (px_c, px_g, px_h, px_d, px_s))
         arms_ok = f_c[:, None] & f_h
+        arm_px = np.stack([np.broadcast_to(c_px[:, None], h_px.shape), h_px], axis=2)  # (K, 4, 2, 2)
         discs_ok, shadow_ok = f_d.all(axis=2), f_s.all(axis=1)
         drop_ok = f_c & f_g
         dark = (35, 35, 40)
@@ -294,7 +302,7 @@ class Overlay:
                               cv2.LINE_8, _SHIFT)
             if not f_c[k]:
                 continue
-            arms = [np.stack([c_px[k], h_px[k, r]]) for r in range(4) if arms_ok[k, r]]
+            arms = [arm_px[k, r] for r in range(4) if arms_ok[k, r]]
             cv2.polylines(img, arms, False, dark, self.thick + 1, cv2.LINE_AA, _SHIFT)
             polys = [d_px[k, r] for r in range(4) if discs_ok[k, r]]
             cv2.fillPoly(img, polys, col, cv2.LINE_AA, _SHIFT)

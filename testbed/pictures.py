@@ -95,7 +95,8 @@ class RunPictures:
         self.targets = None if targets is None else np.asarray(targets, float).reshape(-1, 3)
         self.iteration: int | None = None
         self.iterations: int | None = None
-        self.busy_s = 0.0  # wall time spent on pictures (drawing, rendering, encoding)
+        self.busy_s = 0.0  # wall time spent on pictures in the calling thread (drawing, rendering)
+        self.busy_cpu_s = 0.0  # and its CPU time (the encoder's thread and process not included)
         self.frames_drawn = 0
         self.failed = False
         self._marked = False  # a segment was marked: images of marked segments only
@@ -119,7 +120,7 @@ class RunPictures:
         (of ``iterations``), each vehicle's ``targets`` (N, 3) m, the desired shares ``pi``."""
         if self.failed:
             return
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.thread_time()
         try:
             self._frame(t, mark, iteration, iterations, targets, pi)
         except Exception:  # pictures must never cost the flight
@@ -127,6 +128,7 @@ class RunPictures:
             self.failed = True
         finally:
             self.busy_s += time.perf_counter() - start
+            self.busy_cpu_s += time.thread_time() - cpu
 
     def _frame(self, t, mark, iteration, iterations, targets, pi) -> None:
         if iteration is not None:
@@ -243,7 +245,7 @@ class RunPictures:
         report (names relative to ``out``, the video's speed, frames and duration)."""
         if self._result is not None:
             return dict(self._result)
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.thread_time()
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         result: dict = {}
@@ -265,6 +267,8 @@ class RunPictures:
                           video_size=[self.camera.config.width, self.camera.config.height])
             self._video = None
         self.busy_s += time.perf_counter() - start
+        self.busy_cpu_s += time.thread_time() - cpu
         result["pictures_wall_s"] = round(self.busy_s, 3)
+        result["pictures_cpu_s"] = round(self.busy_cpu_s, 3)
         self._result = result
         return dict(result)
