@@ -253,11 +253,15 @@ class VideoWriter:
     """
 
     def __init__(self, path: str | Path, fps: float = 10.0, crf: int = 23,
-                 annotate: bool = True, queue: int = 8, preset: str = "veryfast") -> None:
+                 annotate: bool = True, queue: int = 8, preset: str = "veryfast",
+                 qp: int | None = None) -> None:
         if not fps > 0:
             raise ValueError(f"fps must be > 0, got {fps}")
         if not 0 <= crf <= 51:
             raise ValueError(f"crf must be in 0..51, got {crf}")
+        if qp is not None and not 0 <= qp <= 51:
+            raise ValueError(f"qp must be in 0..51, got {qp}")
+        self.qp = qp  # a constant quantizer instead of crf: x264 skips its rate-control analysis
         self.path = Path(path)
         self.fps = float(fps)
         self.crf = int(crf)
@@ -276,7 +280,8 @@ class VideoWriter:
             str(self.path), (w + w % 2, h + h % 2), pix_fmt_in="yuv420p", pix_fmt_out="yuv420p",
             fps=self.fps, codec="libx264", quality=None, macro_block_size=1,
             ffmpeg_log_level="error",
-            output_params=["-crf", str(self.crf), "-preset", self.preset, "-movflags", "+faststart"],
+            output_params=(["-qp", str(self.qp)] if self.qp is not None else ["-crf", str(self.crf)])
+            + ["-preset", self.preset, "-movflags", "+faststart"],
         )
         gen.send(None)
         self._thread = threading.Thread(target=self._encode, args=(gen,), daemon=True,

@@ -81,6 +81,8 @@ def test_video_plays_at_flight_speed_and_shows_the_vehicles_where_they_are(room,
     assert files["video_frames"] == 63 and files["video_fps"] == 10.0  # 0..6.2 s at 10 Hz
     assert files["video_duration_s"] == pytest.approx(6.2, abs=0.11)  # as long as the flight
     assert pics.finish(tmp_path) == files
+    x264 = (tmp_path / "video.mp4").read_bytes()  # x264 states its settings in the stream
+    assert b"rc=cqp" in x264 and b" qp=22 " in x264  # a constant quantizer: no rate-control analysis
     reader = imageio_ffmpeg.read_frames(str(tmp_path / "video.mp4"))
     meta = next(reader)
     assert meta["size"] == (640, 360) and meta["fps"] == pytest.approx(10.0)

@@ -130,7 +130,7 @@ class Encoder:
             write(conn, ns, data)
 
     def _queue(self, key: tuple, conn: Any, ns: int, row: list) -> None:
-        """Queue a message of layout ``key`` (see :meth:`_layout`) on ``conn`` at ``ns``."""
+        """Queue a message of layout ``key`` (see :meth:`_group`) on ``conn`` at ``ns``."""
         g = self._groups.get(key)
         if g is None:
             g = self._group(key)

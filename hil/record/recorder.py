@@ -3,8 +3,8 @@
 The bag is a rosbag2 directory (``metadata.yaml`` + one ``.mcap`` file), bag format version 8,
 MCAP storage with zstd chunks; topics and types in :mod:`hil.record.messages`. The recorder
 checks and copies what it is given and queues it; the bag writer (:mod:`hil.record.writer`,
-rosbags' ``Writer``) writes the queue in batches, each message refilled from its topic's
-template (:mod:`hil.record.encode`). What the bag says about its run:
+rosbags' ``Writer``) writes the queue in batches, the messages of one layout serialized
+together (:mod:`hil.record.encode`, :mod:`hil.record.layout`). What the bag says about its run:
 :mod:`hil.record.metadata`.
 
 Time: every stamp is ``time_origin_ns`` plus the fleet clock in integer ns, and every time the

@@ -43,7 +43,7 @@ __all__ = ["BATCH", "BagWriter", "WriterConfig"]
 
 log = logging.getLogger(__name__)
 
-BATCH = 256  # records queued before they are written (a few thousand messages)
+BATCH = 256  # records queued before they are written (about 500 messages; 1024 measured slower in C)
 
 
 @dataclass(frozen=True)
