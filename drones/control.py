@@ -27,8 +27,12 @@ clamped and only runs where the caller says (in the air), near the setpoint (``i
 near steady flight (``integral_speed_m_s``): it trims a constant error (a wrong mass, drag) and
 does not wind up during a manoeuvre.
 
-The rate at which :meth:`Controller.update` runs is the caller's choice (``dt`` is passed in);
-see :mod:`drones.onboard` for the relation to the physics rate.
+The controller is split as PX4's cascade: :meth:`Controller.position_control` (``mc_pos_control``)
+computes and holds an attitude setpoint (thrust, thrust axis and heading) at the estimator's
+rate; :meth:`Controller.attitude_control` (``mc_att_control`` + ``mc_rate_control`` + mixer) runs
+every control step on it, turned to the present attitude by the delta angle the gyro measured
+since (first order: the held axes ``u`` become ``u - d x u``). :meth:`Controller.update` does
+both at once. The rates are the caller's choice (``dt`` is passed in); see :mod:`drones.onboard`.
 """
 
 from __future__ import annotations
@@ -39,10 +43,19 @@ import numpy as np
 
 from drones.config import data_path, from_table, load_toml, spec
 from drones.model import GRAVITY, QuadrotorModel
-from drones.motors import mix
-from drones.rotations import cross
+from drones.motors import mixer
 
 __all__ = ["ControllerConfig", "Controller", "load_controller"]
+
+# The held attitude setpoint in the body frame is kept as (zx, zy, hx, hy, zz, hz, 0, 0) per
+# vehicle (thrust axis z, heading h): viewed as complex numbers, zx + i zy, hx + i hy, zz + i hz.
+_AXES_ORDER = np.array([0, 1, 3, 4, 2, 5])  # from (zx, zy, zz, hx, hy, hz)
+# Columns of the axes and signs giving, in their order, the rows of the cross-product matrices
+# (hat(a) b = a x b) of z and h.
+_HAT_INDEX = np.array([[6, 4, 1], [4, 6, 0], [6, 5, 3], [5, 6, 2], [1, 0, 6], [3, 2, 6]])
+_HAT_SIGN = np.array([[1.0, -1.0, 1.0], [1.0, 1.0, -1.0]] * 2 + [[-1.0, 1.0, 1.0]] * 2)
+_YZX = np.array([1, 2, 0])
+_ZXY = np.array([2, 0, 1])
 
 @dataclass(frozen=True)
 class ControllerConfig:
@@ -111,6 +124,10 @@ class Controller:
         self.kR[2] /= self._yaw_w
         self.kW = J * 2.0 * azeta * awn  # N m / (rad/s)
         self.J = J
+        self._half_yaw_w = 0.5 * self._yaw_w
+        self._kR_e = self.kR * np.array([1.0, 1.0, -1.0])  # the yaw error's sign (see below)
+        # w x (J w) for a diagonal J: (Jz - Jy) wy wz, (Jx - Jz) wz wx, (Jy - Jx) wx wy
+        self._j_gyro = J[[2, 0, 1]] - J[[1, 2, 0]]
         self.tan_tilt = float(np.tan(np.radians(c.max_tilt_deg)))
         self.f_min = c.min_thrust_fraction * model.weight_n
         self.f_max = 4.0 * model.max_rotor_thrust_n
@@ -121,29 +138,61 @@ class Controller:
         # Scaramuzza, "Differential flatness of quadrotor dynamics subject to rotor drag", RA-L
         # 2018), in the body frame's level-flight form: world axes, D_x = D_y assumed.
         self._drag = np.asarray(model.drag_coefficients_n_s_m, dtype=float)
+        self._gravity = np.array([0.0, 0.0, GRAVITY])
         self.integral = np.zeros((self.n, 3))
-        self.last_collective = np.zeros(self.n)
+        self._mixer = mixer(model)
+        n = self.n
+        # The attitude setpoint the position control holds between its updates (PX4's
+        # vehicle_attitude_setpoint): thrust magnitude (N,) N, and thrust axis and heading (N, 6)
+        # in the body frame of the attitude it was computed at, with their cross-product
+        # matrices (N, 6, 3) (column 6 of the buffer stays 0) to carry them to the present.
+        self._thrust = np.zeros(n)
+        self._axes = np.zeros((n, 8))
+        self._axes[:, 4] = self._axes[:, 2] = 1.0  # level, heading along body x
+        self._axes_hat = self._axes.take(_HAT_INDEX, axis=1) * _HAT_SIGN
+        self._world_axes = np.zeros((n, 2, 3))  # thrust axis and heading, world frame
+        self._body_axes = np.zeros((n, 2, 3))
+        self._errors = np.zeros((n, 6))
+        self._error_limit = np.repeat([c.max_position_error_m, c.max_velocity_error_m_s], 3)
+        self._integral_zone = np.repeat([c.integral_zone_m, c.integral_speed_m_s], 3)
+        self._pd_gains = np.vstack((np.diag(self.kp), np.diag(self.kd)))  # (6, 3)
+        self._yaw_axis = np.zeros((n, 3))
+        self._u_now = np.zeros((n, 8))
+        self._du = np.zeros((n, 6, 1))
+        self._e = np.zeros((n, 3))
+        self._wrench = np.zeros((n, 4))
+        # last collective thrust (N,) N: a view, overwritten at every attitude step
+        self.last_collective = self._wrench[:, 0]
 
-    def _attitude_error(self, rotation: np.ndarray, b3d: np.ndarray, head: np.ndarray) -> np.ndarray:
-        """Body-frame attitude error (N, 3), rad-like: ``2 sign(w) v`` of the error quaternion
-        from the present attitude to the desired one (thrust axis ``b3d``, heading ``head``
-        normal to it, any length; world frame), with the yaw part weighted down as PX4 does
-        (see the module docstring)."""
-        both = np.einsum("nji,njk->nik", rotation, np.stack((b3d, head), axis=2))  # body frame
-        zx, zy, zz = both[:, 0, 0], both[:, 1, 0], both[:, 2, 0]
-        hx, hy, hz = both[:, 0, 1], both[:, 1, 1], both[:, 2, 1]
-        c = np.clip(zz, -1.0 + 1e-9, 1.0)  # cosine of the tilt error
-        # The heading after the tilt: rotate head by the inverse tilt (axis (zy, -zx, 0) x sin).
-        kh = (zy * hx - zx * hy) / (1.0 + c)
-        half = (0.5 * self._yaw_w) * np.arctan2(hy * c - zy * hz - zx * kh, hx * c - zx * hz + zy * kh)
-        sz, cz = np.sin(half), np.cos(half)
-        # tilt quaternion (body frame): vector (z x zd) / (2 cos(a/2)) = (-zy, zx, 0) / (2 tw)
-        tw = np.sqrt(0.5 * (1.0 + c))
-        s = 1.0 / tw
-        e = np.empty((len(c), 3))
-        e[:, 0] = s * (sz * zx - cz * zy)
-        e[:, 1] = s * (cz * zx + sz * zy)
-        e[:, 2] = 2.0 * tw * sz
+    def _attitude_error(self, u: np.ndarray) -> np.ndarray:
+        """Body-frame attitude error (N, 3), rad-like, yaw part times -1/2 (the -2 is in the yaw
+        gain): ``2 sign(w) v`` of the error quaternion from the present attitude to the desired
+        one, ``u`` (N, 8) = the axes (see ``_AXES_ORDER``) of the thrust axis and the heading
+        (normal to it, any length) in the present body frame, with the yaw part weighted down
+        as PX4 does (see the module docstring). In complex numbers (z = zx + i zy, h = hx + i hy):
+        one operation does the work of two real ones."""
+        uc = u.view(np.complex128)
+        z, h = uc[:, 0], uc[:, 1]
+        zz, hz = u[:, 4], u[:, 5]
+        c = np.maximum(zz, -1.0 + 1e-9)  # cosine of the tilt error
+        opc = c + 1.0
+        # The heading after the tilt (rotated by the inverse tilt, axis (zy, -zx, 0) x sin):
+        # x + i y = c h - z (hz + i kh), kh = (zy hx - zx hy) / (1 + c) = -Im(conj(z) h) / (1 + c)
+        k = (z.conj() * h).imag / opc * -1j
+        k += hz
+        heading = c * h
+        heading -= z * k
+        half = np.arctan2(heading.imag, heading.real)
+        half *= -self._half_yaw_w
+        # tilt quaternion (body frame): vector (z x zd) / (2 cos(a/2)) = (-zy, zx, 0) / (2 tw);
+        # with the yaw half-angle a: (e0 + i e1) = i exp(-i a) z / tw, e2 = 2 tw sin(a)
+        rot = np.exp(half * 1j)
+        rot /= np.sqrt(opc * 0.5)  # exp(-i a) / tw
+        ez = rot * z
+        e = self._e
+        np.negative(ez.imag, out=e[:, 0])
+        np.copyto(e[:, 1], ez.real)
+        np.multiply(rot.imag, opc, out=e[:, 2])  # -sin(a) / tw * 2 tw^2 = -2 tw sin(a)
         return e
 
     def reset_integral(self, mask: np.ndarray | None = None) -> None:
@@ -167,62 +216,115 @@ class Controller:
         integrate: np.ndarray,
         position_weight: np.ndarray | None = None,
     ) -> np.ndarray:
-        """Rotor thrusts (N, 4), N, for the estimated state and the setpoints.
+        """Rotor thrusts (N, 4), N, for the estimated state and the setpoints: one
+        :meth:`position_control` and one :meth:`attitude_control` at that attitude.
 
-        ``position``/``velocity`` (N, 3) world m, m/s; ``rotation`` (N, 3, 3) body to world;
-        ``rates`` (N, 3) body rad/s; setpoints (N, 3) world and ``sp_yaw`` (N,) rad;
-        ``integrate`` (N,) bool: which integrators run this step (``dt`` s);
+        ``rates`` (N, 3) body rad/s; for the rest see :meth:`position_control`.
+        """
+        self.position_control(position, velocity, rotation, sp_position, sp_velocity,
+                              sp_acceleration, sp_yaw, dt, integrate, position_weight)
+        return self._mixer.thrusts(self._attitude_wrench(rates, None))[0]
+
+    def position_control(
+        self,
+        position: np.ndarray,
+        velocity: np.ndarray,
+        rotation: np.ndarray,
+        sp_position: np.ndarray,
+        sp_velocity: np.ndarray,
+        sp_acceleration: np.ndarray,
+        sp_yaw: np.ndarray,
+        dt: float,
+        integrate: np.ndarray | None,
+        position_weight: np.ndarray | None = None,
+    ) -> None:
+        """Update the held attitude setpoint (thrust and desired attitude) from the estimate.
+
+        ``position``/``velocity`` (N, 3) world m, m/s; ``rotation`` (N, 3, 3) body to world,
+        the attitude the setpoint is expressed against (:meth:`attitude_control` carries it to
+        the present with the delta angle turned since); setpoints (N, 3) world and ``sp_yaw``
+        (N,) rad; ``integrate`` (N,) bool: which integrators run over ``dt`` s (None: all);
         ``position_weight`` (N, 3) in [0, 1] scales the position gain per axis (0 = the axis
         tracks velocity only, as in a descent without position).
         """
         c = self.config
-        e_p = sp_position - position
-        lim = c.max_position_error_m
-        np.minimum(e_p, lim, out=e_p)
-        np.maximum(e_p, -lim, out=e_p)
+        err = self._errors  # (N, 6): position and velocity errors, clamped
+        e_p, e_v = err[:, :3], err[:, 3:]
+        np.subtract(sp_position, position, out=e_p)
+        np.subtract(sp_velocity, velocity, out=e_v)
+        np.minimum(err, self._error_limit, out=err)
+        np.maximum(err, -self._error_limit, out=err)
         if position_weight is not None:
             e_p *= position_weight
-        e_v = sp_velocity - velocity
-        lim = c.max_velocity_error_m_s
-        np.minimum(e_v, lim, out=e_v)
-        np.maximum(e_v, -lim, out=e_v)
-        if c.integral_gain > 0.0:
-            # Conditional integration (anti-windup): only near the setpoint, so a large step does
-            # not wind the integrator up into a slow overshoot.
-            near = np.abs(e_p) < c.integral_zone_m
-            near &= np.abs(e_v) < c.integral_speed_m_s  # steady: a sag, not a manoeuvre
-            near &= integrate[:, None]
-            self.integral += (c.integral_gain * dt) * (e_p * near)
+        if c.integral_gain > 0.0 and dt > 0.0:
+            # Conditional integration (anti-windup): only near the setpoint and near steady
+            # flight (a sag, not a manoeuvre), so a large step does not wind the integrator up
+            # into a slow overshoot.
+            near = np.abs(err) < self._integral_zone
+            near = near[:, :3] & near[:, 3:]
+            if integrate is not None:
+                near &= integrate[:, None]
+            np.add(self.integral, e_p * (c.integral_gain * dt), out=self.integral, where=near)
             lim = c.integral_limit_m_s2
             np.minimum(self.integral, lim, out=self.integral)
             np.maximum(self.integral, -lim, out=self.integral)
-        force = self.kp * e_p
-        force += self.kd * e_v
+        force = err @ self._pd_gains  # kp e_p + kd e_v
         force += sp_acceleration
         force += self.integral
-        force[:, 2] += GRAVITY
+        force += self._gravity
         force *= self.mass
         force += self._drag * sp_velocity  # drag feed-forward (level-flight form)
         fz = force[:, 2]  # a view: clamping it clamps force
         np.minimum(fz, self.f_max, out=fz)
         np.maximum(fz, self.f_min, out=fz)
-        # Tilt limit on the horizontal part.
-        horiz = np.sqrt(force[:, 0] ** 2 + force[:, 1] ** 2)
-        scale = np.minimum(1.0, (fz * self.tan_tilt) / np.maximum(horiz, 1e-12))
-        force[:, :2] *= scale[:, None]
-        collective = (force * rotation[:, :, 2]).sum(axis=1)
-        np.minimum(collective, self.f_max, out=collective)
-        np.maximum(collective, self.f_min, out=collective)
+        # Tilt limit on the horizontal part (fz > 0).
+        horiz = np.hypot(force[:, 0], force[:, 1])
+        tilt = horiz / fz
+        if (tilt.item() if self.n == 1 else tilt.max()) > self.tan_tilt:
+            scale = np.minimum(1.0, self.tan_tilt / np.maximum(tilt, 1e-12))
+            force[:, :2] *= scale[:, None]
+            horiz *= scale
         # Desired attitude from the force direction and the yaw setpoint: b3d along the force,
         # the heading (cos yaw, sin yaw, 0) less its part along b3d (Lee's b1d, unnormalised).
-        b3d = force / np.sqrt((force * force).sum(axis=1))[:, None]
-        cy, sy = np.cos(sp_yaw), np.sin(sp_yaw)
-        head = b3d * -(b3d[:, 0] * cy + b3d[:, 1] * sy)[:, None]
-        head[:, 0] += cy
-        head[:, 1] += sy
-        torque = cross(rates, rates * self.J)
-        torque += self.kR * self._attitude_error(rotation, b3d, head)
-        torque -= self.kW * rates
-        self.last_collective = collective
-        return mix(self.model, collective, torque)
+        norm = np.hypot(horiz, fz, out=self._thrust)
+        world = self._world_axes
+        b3d = np.divide(force, norm[:, None], out=world[:, 0])
+        yaw_axis = self._yaw_axis  # (cos yaw, sin yaw, 0)
+        cy = np.cos(sp_yaw, out=yaw_axis[:, 0])
+        sy = np.sin(sp_yaw, out=yaw_axis[:, 1])
+        along = b3d[:, 0] * cy
+        along += b3d[:, 1] * sy
+        head = np.multiply(b3d, along[:, None], out=world[:, 1])
+        np.subtract(yaw_axis, head, out=head)
+        # in the body frame: rows (R^T b3d)^T = b3d^T R, and their cross-product matrices
+        body = np.matmul(world, rotation, out=self._body_axes).reshape(self.n, 6)
+        np.take(body, _AXES_ORDER, axis=1, out=self._axes[:, :6], mode="clip")
+        np.multiply(self._axes.take(_HAT_INDEX, axis=1), _HAT_SIGN, out=self._axes_hat)
 
+    def attitude_control(self, rates: np.ndarray, delta_angle: np.ndarray | None) -> np.ndarray:
+        """Rotor thrusts (N, 4), N, for the held attitude setpoint, the body ``rates`` (N, 3)
+        rad/s and ``delta_angle`` (N, 3) rad, the rotation turned since the attitude the
+        setpoint was computed against (None: none); the collective thrust is the held
+        thrust's part along the present body z."""
+        return self._mixer.thrusts(self._attitude_wrench(rates, delta_angle))[0]
+
+    def attitude_speeds(self, rates: np.ndarray, delta_angle: np.ndarray | None) -> np.ndarray:
+        """Rotor-speed commands (N, 4), rad/s, of :meth:`attitude_control`."""
+        return self._mixer.speeds(self._attitude_wrench(rates, delta_angle))
+
+    def _attitude_wrench(self, rates: np.ndarray, delta_angle: np.ndarray | None) -> np.ndarray:
+        if delta_angle is None:
+            u = self._axes
+        else:  # the setpoint axes in the present body frame: u - d x u = u + hat(u) d
+            np.matmul(self._axes_hat, delta_angle[:, :, None], out=self._du)
+            u = self._u_now
+            np.add(self._axes[:, :6], self._du[:, :, 0], out=u[:, :6])
+        wrench = self._wrench
+        collective = np.multiply(self._thrust, u[:, 4], out=wrench[:, 0])
+        np.minimum(collective, self.f_max, out=collective)
+        np.maximum(collective, self.f_min, out=collective)
+        torque = np.multiply(rates.take(_YZX, axis=1), rates.take(_ZXY, axis=1), out=wrench[:, 1:])
+        torque *= self._j_gyro  # w x J w
+        torque += self._kR_e * self._attitude_error(u)
+        torque -= self.kW * rates
+        return wrench

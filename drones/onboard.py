@@ -1,109 +1,47 @@
 """The onboard software of N vehicles: flight modes, estimator, controller and mixer, vectorised.
 
 :class:`Onboard` is what runs on each vehicle's autopilot, for N vehicles of one model at once.
-Every physics step (:meth:`Onboard.step`) it propagates the estimator with the IMU, fuses the
-motion-capture poses that arrived, runs the mode logic, and every ``control_every``-th step runs
-the controller, whose rotor-speed commands are held until the next control step.
+It is multi-rate, as PX4's modules are (each runs on its input topic's updates):
 
-Rates: the estimator runs at the physics rate (IMU sample per step); the controller at
-``physics_hz / control_every``. With the default 240 Hz physics and ``control_every = 1`` the
-controller runs at 240 Hz, one decision per physics step: a faster controller cannot act within a
-physics step, because the rotor forces are held constant over it. For 480 Hz control, run the
-physics at 480 Hz (``physics_hz`` of the world).
+- every physics step (:meth:`Onboard.step`) the IMU sample is summed into the estimator's delta
+  angle and delta velocity (PX4's ``ImuDownSampler`` in ``src/modules/ekf2/EKF``);
+- every ``round(physics_hz / EstimatorConfig.filter_rate_hz)``-th step (120 Hz on the 240 Hz
+  physics; EKF2 predicts every ``EKF2_PREDICT_US`` = 10 ms) the estimator predicts on the sums
+  and fuses the motion-capture poses that arrived, the mode logic runs, and the position
+  controller (``mc_pos_control``, run on each ``vehicle_local_position``) updates the attitude
+  setpoint it then holds (a command between updates refreshes it at once);
+- every ``control_every``-th step the attitude and rate control and the mixer
+  (``mc_att_control``, ``mc_rate_control``) turn the held setpoint by the delta angle turned since
+  the filter's update (EKF2's output predictor at the IMU rate) and give rotor-speed commands,
+  held until the next control step.
 
-Modes (``MODE_NAMES``), as a PX4 pilot knows them:
+With the default 240 Hz physics and ``control_every = 1`` the attitude control runs at 240 Hz,
+one decision per physics step: a faster controller cannot act within a physics step, because
+the rotor forces are held constant over it. For 480 Hz control, run the physics at 480 Hz
+(``physics_hz`` of the world).
 
-- ``disarmed``: motors off. ``arm`` -> ``idle`` (motors at idle speed on the ground); refused
-  without a fresh motion-capture pose (the estimator is degraded), as PX4 refuses to arm
-  without a position estimate.
-- ``takeoff``: climbs to the requested altitude above the take-off point on a reference that
-  accelerates at ``takeoff_acceleration_m_s2`` to ``takeoff_speed_m_s`` and brakes at the same
-  rate onto the target (:mod:`drones.takeoff`), its velocity and acceleration fed forward, the
-  position integrator held while it moves, the mass learned by the hover-thrust estimator
-  (:mod:`drones.hover_thrust`): PX4's smooth take-off; then ``hold`` there. Refused unless
-  ``idle`` and healthy.
-- ``hold``: holds a point. Setpoints that arrive switch a ``hold`` vehicle to ``offboard`` unless
-  the hold was commanded (``hold`` latches until :meth:`Onboard.offboard`).
-- ``offboard``: tracks the latest setpoint (position, velocity, acceleration, yaw). With no
-  setpoint for ``setpoint_timeout_s`` it falls back to ``hold`` (PX4's offboard-loss failsafe).
-- ``land``: descends at ``land_speed_m_s`` holding x, y; when the land detector sees the vehicle
-  still (estimated speed below ``land_detect_speed_m_s`` for ``land_detect_time_s``) it disarms.
-- ``failsafe_hold``: the estimator is degraded (motion capture lost): hold the dead-reckoned
-  position, level; back to the previous mode when poses return. After ``failsafe_land_after_s``
-  degraded it becomes ``failsafe_land`` (a descent like ``land``, which continues even if poses
-  return; the operator can then command ``hold``).
-- ``killed``: motors off at once (emergency stop); ``arm`` again only at rest.
-
-Failure detector (PX4's ``FD_FAIL_R``/``FD_FAIL_P`` with flight termination): a flying vehicle
-whose estimated tilt exceeds ``failure_tilt_rad`` (a dead motor, a collision) has its motors
-stopped (``killed``) and reports a ``vehicle_lost`` event. Vehicles listed in
-:attr:`Onboard.arm_refusals` (index -> reason) refuse to arm (a failed pre-arm check).
+Modes: :mod:`drones.modes`.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
 
 import numpy as np
 
-from drones.config import spec
 from drones.control import Controller, ControllerConfig
 from drones.estimator import Estimator, EstimatorConfig
 from drones.hover_thrust import HoverThrustEstimator
 from drones.model import QuadrotorModel
-from drones.motors import thrusts_to_speeds
+from drones.modes import CAN_LOSE as _CAN_LOSE
+from drones.modes import FLYING as _FLYING
+from drones.modes import FLYING_MODES as _FLYING_MODES
+from drones.modes import LANDING as _LANDING
+from drones.modes import MODE_NAMES, Mode, OnboardConfig
 from drones.rotations import yaw_of
 from drones.takeoff import takeoff_reference
 
 __all__ = ["OnboardConfig", "Onboard", "MODE_NAMES", "Mode"]
-
-
-class Mode:
-    """Integer codes of the flight modes (index into ``MODE_NAMES``)."""
-
-    DISARMED = 0
-    IDLE = 1
-    TAKEOFF = 2
-    HOLD = 3
-    OFFBOARD = 4
-    LAND = 5
-    FAILSAFE_HOLD = 6
-    FAILSAFE_LAND = 7
-    KILLED = 8
-
-
-MODE_NAMES = ("disarmed", "idle", "takeoff", "hold", "offboard", "land", "failsafe_hold",
-              "failsafe_land", "killed")
-
-_FLYING_MODES = (2, 3, 4, 5, 6, 7)  # take-off to failsafe landing
-_FLYING = np.array([False, False, True, True, True, True, True, True, False])
-_CAN_LOSE = np.array([False, False, True, True, True, False, False, False, False])
-_LANDING = np.array([False, False, False, False, False, True, False, True, False])
-
-
-@dataclass(frozen=True)
-class OnboardConfig:
-    """Mode logic of the onboard software (PX4-like defaults)."""
-
-    control_every: int = field(default=1, metadata=spec(ge=1, le=100, doc="physics steps per control step"))
-    takeoff_speed_m_s: float = field(default=0.5, metadata=spec(gt=0.0, le=5.0, unit="m/s"))
-    takeoff_acceleration_m_s2: float = field(default=1.0, metadata=spec(
-        gt=0.0, le=10.0, unit="m/s^2", doc="take-off reference's acceleration and braking"))
-    land_speed_m_s: float = field(default=0.4, metadata=spec(gt=0.0, le=3.0, unit="m/s"))
-    setpoint_timeout_s: float = field(default=1.0, metadata=spec(gt=0.0, le=60.0, unit="s"))
-    failsafe_land_after_s: float = field(default=2.0, metadata=spec(ge=0.0, le=600.0, unit="s"))
-    land_detect_speed_m_s: float = field(default=0.1, metadata=spec(gt=0.0, le=1.0, unit="m/s"))
-    land_detect_time_s: float = field(default=0.5, metadata=spec(gt=0.0, le=10.0, unit="s"))
-    idle_speed_fraction: float = field(
-        default=0.1, metadata=spec(ge=0.0, lt=1.0, doc="armed idle rotor speed / max"))
-    max_takeoff_altitude_m: float = field(default=10.0, metadata=spec(gt=0.0, le=100.0, unit="m"))
-    mocap_gate_m: float = field(default=0.3, metadata=spec(
-        gt=0.0, le=100.0, unit="m", doc="innovation gate: a pose this far from the estimate is "
-        "rejected (unless the estimator is degraded)"))
-    hover_thrust_time_constant_s: float = field(default=0.5, metadata=spec(
-        ge=0.0, le=60.0, unit="s", doc="hover-thrust (mass) estimator time constant; 0 = off"))
-    failure_tilt_rad: float = field(default=1.05, metadata=spec(
-        gt=0.3, le=3.2, unit="rad", doc="tilt beyond which a flying vehicle is terminated"))
 
 
 class Onboard:
@@ -154,8 +92,17 @@ class Onboard:
         self._rejecting = np.zeros(n, dtype=bool)  # the last pose of each vehicle was rejected
         self._cos_fail = float(np.cos(self.config.failure_tilt_rad))
         tau = self.config.hover_thrust_time_constant_s
-        self._hte_every = max(1, int(round(1.0 / (60.0 * dt))))  # ~60 Hz, as PX4's runs
-        self.hover_thrust = HoverThrustEstimator(model, n, dt * self._hte_every, tau) if tau > 0.0 else None
+        fdt = self.estimator.filter_dt
+        self._hte_every = max(1, int(round(1.0 / (60.0 * fdt))))  # filter updates; ~60 Hz, as PX4's
+        self.hover_thrust = HoverThrustEstimator(model, n, fdt * self._hte_every, tau) if tau > 0.0 else None
+        self._updates = 0
+        # Held between position-control updates: which vehicles fly, the commands of the others.
+        self._flying = np.zeros(n, dtype=bool)
+        self._all_flying = self._any_flying = False
+        self._ground_commands = np.zeros((n, 4))
+        self._dirty = True  # a command changed modes or targets: position control at the next step
+        self._all = np.arange(n)
+        self._zeros = np.zeros((n, 3))  # a setpoint of no velocity or acceleration (read only)
 
     # --- status ---
     @property
@@ -194,6 +141,7 @@ class Onboard:
 
     def arm(self, which=None) -> dict[int, str]:
         """Arm the selected vehicles (motors to idle on the ground)."""
+        self._dirty = True
         sel = self._sel(which)
         refused: dict[int, str] = {}
         degraded = self.degraded()
@@ -216,6 +164,7 @@ class Onboard:
 
     def takeoff(self, altitude_m: float, which=None) -> dict[int, str]:
         """Climb to ``altitude_m`` above the present position of each selected vehicle."""
+        self._dirty = True
         sel = self._sel(which)
         refused: dict[int, str] = {}
         if not (0.0 < altitude_m <= self.config.max_takeoff_altitude_m):
@@ -244,6 +193,7 @@ class Onboard:
 
     def hold(self, which=None) -> dict[int, str]:
         """Hold the present (estimated) position; latched until :meth:`offboard`."""
+        self._dirty = True
         sel = self._sel(which) & self.in_air
         refused = {int(i): "not in the air" for i in np.flatnonzero(self._sel(which) & ~self.in_air)}
         sel &= self.mode != Mode.FAILSAFE_HOLD
@@ -254,6 +204,7 @@ class Onboard:
 
     def offboard(self, which=None) -> dict[int, str]:
         """Release a commanded hold: the selected vehicles follow setpoints again."""
+        self._dirty = True
         sel = self._sel(which)
         self.hold_latched[sel] = False
         refused = {int(i): "not in the air" for i in np.flatnonzero(sel & ~self.in_air)}
@@ -261,6 +212,7 @@ class Onboard:
 
     def land(self, which=None) -> dict[int, str]:
         """Descend and disarm on touch-down."""
+        self._dirty = True
         sel = self._sel(which)
         refused = {int(i): "not in the air" for i in np.flatnonzero(sel & ~self.in_air)}
         go = sel & self.in_air & ~_LANDING[self.mode]
@@ -274,6 +226,7 @@ class Onboard:
 
     def kill(self, which=None) -> None:
         """Motors off at once."""
+        self._dirty = True
         sel = self._sel(which)
         self.mode[sel] = Mode.KILLED
 
@@ -308,68 +261,94 @@ class Onboard:
                 positions, velocities = np.asarray(positions)[keep], np.asarray(velocities)[keep]
                 accelerations, yaws = np.asarray(accelerations)[keep], np.asarray(yaws)[keep]
                 arrived = arrived[keep]
-        self.sp_position[v] = positions
-        self.sp_velocity[v] = velocities
-        self.sp_acceleration[v] = accelerations
-        self.sp_yaw[v] = yaws
-        self.sp_time[v] = arrived
+        # every vehicle, in order (a fleet's stream): slices, no indexing
+        sel = slice(None) if len(v) == self.n and (self.n == 1 or (v == self._all).all()) else v
+        self.sp_position[sel] = positions
+        self.sp_velocity[sel] = velocities
+        self.sp_acceleration[sel] = accelerations
+        self.sp_yaw[sel] = yaws
+        self.sp_time[sel] = arrived
 
     def receive_mocap(self, vehicles, capture_times, positions, quaternions,
                       arrival_times=None) -> None:
-        """Motion-capture poses that arrived (fused at the next :meth:`step`); ``arrival_times``
-        (M,) s, when each arrived (between two steps; default now), for the latency statistics.
+        """Motion-capture poses that arrived (fused at the next filter update of :meth:`step`);
+        ``arrival_times`` (M,) s, when each arrived (between two steps; default now), for the
+        latency statistics.
 
-        A pose that is not finite, or (estimator healthy) farther than ``mocap_gate_m`` from the
-        estimate brought back to its capture time, is rejected, as PX4's EKF2 gates vision
-        innovations; the first rejection of a run is reported (``mocap_rejected``). Rejected long
-        enough, the estimator degrades, and the next pose resets it.
+        At fusion a pose that is not finite, or (vehicle not degraded) farther than
+        ``mocap_gate_m`` from the estimate at its capture time, is rejected, as PX4's EKF2 gates
+        vision innovations; the first rejection of a run of them is reported
+        (``mocap_rejected``). Rejected long enough, the estimator degrades, and the next pose
+        resets it.
         """
-        if len(vehicles):
-            v, tc = np.asarray(vehicles, dtype=int), np.asarray(capture_times, float)
-            ta = (np.full(len(v), self.time) if arrival_times is None
-                  else np.asarray(arrival_times, float))
-            p, q = np.asarray(positions, float), np.asarray(quaternions, float)
-            est = self.estimator
-            finite = np.isfinite(p).all(axis=1) & np.isfinite(q).all(axis=1) & np.isfinite(tc)
-            with np.errstate(invalid="ignore"):
-                then = est.position[v] - est.velocity[v] * (self.time - tc)[:, None]
-                far = np.linalg.norm(p - then, axis=1) > self.config.mocap_gate_m
-            ok = finite & ~(far & ~est.degraded(self.time)[v])
-            if not ok.all():
-                for k in np.flatnonzero(~ok):
-                    i = int(v[k])
-                    if not self._rejecting[i]:
-                        self._event(i, "mocap_rejected", "pose not finite" if not finite[k] else
-                                    f"pose {np.linalg.norm(p[k] - then[k]):.2f} m from the estimate")
-                    self._rejecting[i] = True
-                v, tc, p, q, ta = v[ok], tc[ok], p[ok], q[ok], ta[ok]
-            self._rejecting[v] = False
-            if len(v):
-                self._pending.append((v, tc, p, q, ta))
+        if not len(vehicles):
+            return
+        v = np.asarray(vehicles, dtype=int)
+        ta = (np.full(len(v), self.time) if arrival_times is None
+              else np.asarray(arrival_times, float))
+        self._pending.append((v, np.asarray(capture_times, float), np.asarray(positions, float),
+                              np.asarray(quaternions, float), ta))
+
+    def _fuse_pending(self, now: float) -> None:
+        """Fuse the poses that arrived since the last filter update; report rejections."""
+        pend, self._pending = self._pending, []
+        est = self.estimator
+        joined = pend[0] if len(pend) == 1 else [np.concatenate([p[j] for p in pend]) for j in range(5)]
+        rejected = est.fuse(now, *joined, gate_m=self.config.mocap_gate_m)
+        was = None if rejected is None else self._rejecting[rejected.vehicles]
+        self._rejecting[joined[0]] = False
+        if rejected is not None:
+            seen = set()
+            for i, d, before in zip(rejected.vehicles.tolist(), rejected.distances_m.tolist(), was):
+                if not before and i not in seen:
+                    self._event(i, "mocap_rejected", "pose not finite" if math.isnan(d) else
+                                f"pose {d:.2f} m from the estimate")
+                seen.add(i)
+            self._rejecting[rejected.vehicles] = True
 
     # --- the loop ---
     def step(self, now: float, gyro: np.ndarray, accel: np.ndarray) -> np.ndarray:
-        """One physics step at time ``now``: IMU in, rotor-speed commands (N, 4) rad/s out."""
+        """One physics step at time ``now``: IMU in, rotor-speed commands (N, 4) rad/s out.
+
+        Multi-rate, as PX4's modules: the IMU sample goes into the estimator's delta angle and
+        velocity every step; on a filter update (``EstimatorConfig.filter_rate_hz``: EKF2's
+        prediction) the motion-capture poses that arrived are fused, the mode logic and the
+        position controller run (PX4's ``mc_pos_control`` runs on each
+        ``vehicle_local_position``); every ``control_every``-th step the attitude and rate
+        control and the mixer run (``mc_att_control``, ``mc_rate_control``) on the held
+        attitude setpoint, turned to the present attitude by the delta angle (EKF2's output
+        predictor).
+        """
         self.time = now
         est = self.estimator
-        est.predict(now, gyro, accel)
-        if self.hover_thrust is not None and self._steps % self._hte_every == 0:
-            self.hover_thrust.update(self.controller.mass, self.controller.last_collective,
-                                     est.rotation, accel - est.accel_bias, est.position[:, 2],
-                                     est.velocity[:, 2], _FLYING[self.mode])
-        if self._pending:
-            pend, self._pending = self._pending, []
-            if len(pend) == 1:
-                est.fuse(now, *pend[0])
-            else:
-                est.fuse(now, *(np.concatenate([p[j] for p in pend]) for j in range(5)))
-        self._modes(now)
+        if est.predict(now, gyro, accel):
+            self._updates += 1
+            if self.hover_thrust is not None and self._updates % self._hte_every == 0:
+                self.hover_thrust.update(self.controller.mass, self.controller.last_collective,
+                                         est.rotation, est.accel_mean, est.position[:, 2],
+                                         est.velocity[:, 2], self._flying)
+            if self._pending:
+                self._fuse_pending(now)
+            self._modes(now, est.filter_dt)
+            self._position_control(est.filter_dt)
+        elif self._dirty:  # a command since the last update: new targets now, no integration
+            self._position_control(0.0)
         if self._steps % self.config.control_every == 0:
-            self.rotor_commands = self._control(self.dt * self.config.control_every)
+            self.rotor_commands = self._rotors()
         self._steps += 1
         return self.rotor_commands
 
-    def _modes(self, now: float) -> None:
+    def _rotors(self) -> np.ndarray:
+        """Rotor-speed commands (N, 4): attitude control and mixer for the flying vehicles."""
+        if not self._any_flying:
+            return self._ground_commands.copy()
+        est = self.estimator
+        speeds = self.controller.attitude_speeds(est.rates, est.delta_angle if est.samples else None)
+        if self._all_flying:
+            return speeds
+        return np.where(self._flying[:, None], speeds, self._ground_commands)
+
+    def _modes(self, now: float, dt: float) -> None:
         c = self.config
         mode = self.mode
         est = self.estimator
@@ -377,8 +356,8 @@ class Onboard:
         # Modes present (absent ones cost no numpy call), refreshed after a block changes modes.
         count = np.bincount(mode, minlength=len(MODE_NAMES)).tolist()
         # Failure detector: tilted beyond the limit while flying -> flight termination.
-        if any(count[m] for m in _FLYING_MODES):
-            r22 = est.rotation[:, 2, 2]  # cosine of the tilt
+        r22 = est.rotation[:, 2, 2]  # cosine of the tilt
+        if any(count[m] for m in _FLYING_MODES) and r22.min() < self._cos_fail:
             fallen = _FLYING[mode] & (r22 < self._cos_fail)
             for i in np.flatnonzero(fallen):
                 mode[i] = Mode.KILLED
@@ -415,7 +394,7 @@ class Onboard:
         if count[Mode.TAKEOFF]:
             tk = mode == Mode.TAKEOFF
             z, v, a = takeoff_reference(self.takeoff_ref_z[tk], self.takeoff_ref_v[tk],
-                                        self.takeoff_target[tk, 2], self.dt,
+                                        self.takeoff_target[tk, 2], dt,
                                         c.takeoff_acceleration_m_s2, c.takeoff_speed_m_s)
             self.takeoff_ref_z[tk], self.takeoff_ref_v[tk], self.takeoff_ref_a[tk] = z, v, a
             done = tk & (self.takeoff_ref_z >= self.takeoff_target[:, 2] - 0.001) & (
@@ -425,12 +404,16 @@ class Onboard:
             count = np.bincount(mode, minlength=len(MODE_NAMES)).tolist()
         # Setpoints: fresh ones take an unlatched hold to offboard; stale ones end offboard.
         if count[Mode.HOLD] or count[Mode.OFFBOARD]:
-            fresh = now - self.sp_time <= c.setpoint_timeout_s
+            fresh = self.sp_time >= now - c.setpoint_timeout_s
             if count[Mode.HOLD]:
                 go = (mode == Mode.HOLD) & ~self.hold_latched & fresh
                 mode[go] = Mode.OFFBOARD
-            stale = ~fresh if count[Mode.OFFBOARD] == self.n else (mode == Mode.OFFBOARD) & ~fresh
-            if stale.any():
+            stale = None
+            if count[Mode.OFFBOARD] != self.n:
+                stale = (mode == Mode.OFFBOARD) & ~fresh
+            elif not fresh.all():
+                stale = ~fresh
+            if stale is not None and stale.any():
                 self._hold_here(stale)
                 mode[stale] = Mode.HOLD
                 for i in np.flatnonzero(stale):
@@ -439,61 +422,66 @@ class Onboard:
         if count[Mode.LAND] or count[Mode.FAILSAFE_LAND]:
             landing = _LANDING[mode]
             still = np.abs(est.velocity[:, 2]) < c.land_detect_speed_m_s
-            self.still_time = np.where(landing & still, self.still_time + self.dt, 0.0)
+            self.still_time = np.where(landing & still, self.still_time + dt, 0.0)
             touched = landing & (self.still_time >= c.land_detect_time_s)
             mode[touched] = Mode.DISARMED
             for i in np.flatnonzero(touched):
                 self._event(i, "landed", "touch-down detected: disarmed")
 
-    def _control(self, dt: float) -> np.ndarray:
+    def _position_control(self, dt: float) -> None:
+        """Position control of the flying vehicles over ``dt`` s (0: targets only, no integration);
+        the commands of the others (idle speed when armed on the ground, else 0)."""
+        self._dirty = False
         mode = self.mode
-        flying = _FLYING[mode]
-        if flying.all():
-            return thrusts_to_speeds(self.model, self._thrusts(mode, flying, dt))
-        cmd = np.zeros((self.n, 4))
-        cmd[mode == Mode.IDLE] = self._idle
-        if not flying.any():
-            self.controller.reset_integral()
-            return cmd
-        cmd[flying] = thrusts_to_speeds(self.model, self._thrusts(mode, flying, dt))[flying]
-        return cmd
+        count = np.bincount(mode, minlength=len(MODE_NAMES)).tolist()
+        flying_count = sum(count[m] for m in _FLYING_MODES)
+        self._all_flying = flying_count == self.n
+        self._any_flying = flying_count > 0
+        flying = self._flying = _FLYING[mode]
+        if not self._all_flying:
+            self._ground_commands = np.zeros((self.n, 4))
+            self._ground_commands[mode == Mode.IDLE] = self._idle
+            if not self._any_flying:
+                self.controller.reset_integral()
+                return
+        self._thrusts(mode, count, flying, dt)
 
-    def _thrusts(self, mode: np.ndarray, flying: np.ndarray, dt: float) -> np.ndarray:
+    def _thrusts(self, mode: np.ndarray, count: list[int], flying: np.ndarray, dt: float) -> None:
         est = self.estimator
-        all_off = bool((mode == Mode.OFFBOARD).all())
-        if all_off:  # the steady state of a formation flight: every vehicle on its setpoints
+        weight = None
+        if count[Mode.OFFBOARD] == self.n:  # a formation flight's steady state: all on setpoints
             p_d, v_d, a_d, yaw_d = self.sp_position, self.sp_velocity, self.sp_acceleration, self.sp_yaw
-            weight = None
-            integrate = flying
+            integrate = None  # all of them
+        elif count[Mode.HOLD] + count[Mode.FAILSAFE_HOLD] == self.n:  # all holding a point
+            p_d, v_d, a_d, yaw_d = self.hold_point, self._zeros, self._zeros, self.hold_yaw
+            integrate = None
         else:
             p_d = self.hold_point.copy()
             v_d = np.zeros((self.n, 3))
             a_d = np.zeros((self.n, 3))
             yaw_d = self.hold_yaw.copy()
-            weight = None
-            off = mode == Mode.OFFBOARD
-            if off.any():
+            if count[Mode.OFFBOARD]:
+                off = mode == Mode.OFFBOARD
                 p_d[off] = self.sp_position[off]
                 v_d[off] = self.sp_velocity[off]
                 a_d[off] = self.sp_acceleration[off]
                 yaw_d[off] = self.sp_yaw[off]
-            tk = mode == Mode.TAKEOFF
-            if tk.any():
+            integrate = flying
+            if count[Mode.TAKEOFF]:
+                tk = mode == Mode.TAKEOFF
                 p_d[tk, :2] = self.takeoff_target[tk, :2]
                 p_d[tk, 2] = self.takeoff_ref_z[tk]
                 v_d[tk, 2] = self.takeoff_ref_v[tk]
                 a_d[tk, 2] = self.takeoff_ref_a[tk]
-            landing = _LANDING[mode]
-            if landing.any():
+                # Integrators hold while the take-off reference moves (as PX4's during its ramp)
+                # and run once it sits on the target: a heavy vehicle still reaches its altitude.
+                integrate = integrate & ~(tk & (self.takeoff_ref_z < self.takeoff_target[:, 2]))
+            if count[Mode.LAND] or count[Mode.FAILSAFE_LAND]:
+                landing = _LANDING[mode]
                 v_d[landing, 2] = -self.config.land_speed_m_s
                 weight = np.ones((self.n, 3))
                 weight[landing, 2] = 0.0
-            # Integrators hold while the take-off reference moves (as PX4's during its ramp) and
-            # run once it sits on the target: a heavy vehicle still reaches its altitude.
-            climbing = tk & (self.takeoff_ref_z < self.takeoff_target[:, 2])
-            integrate = flying & ~landing & ~climbing
+                integrate = integrate & ~landing
             self.controller.reset_integral(~flying)
-        thrusts = self.controller.update(
-            est.position, est.velocity, est.rotation, est.rates, p_d, v_d, a_d, yaw_d, dt,
-            integrate, weight)
-        return thrusts
+        self.controller.position_control(est.position, est.velocity, est.rotation, p_d, v_d, a_d,
+                                         yaw_d, dt, integrate, weight)

@@ -146,24 +146,67 @@ def test_configuration_errors_name_the_key_and_range():
     w.close()
 
 
-def test_min_separation_from_near_pairs_equals_the_all_pairs_minimum():
-    """Truth keeps the run's minimum separation from a near-pair list from 16 vehicles on: two
-    groups of 15 flying through each other (the closest pairs are far apart at the start) give
-    the brute-force minimum over every pair and step."""
+@pytest.mark.parametrize("n", [6, 30])
+def test_min_separation_from_near_pairs_equals_the_all_pairs_minimum(n):
+    """Truth keeps the run's minimum separation among vehicles in the air from a fixed pair
+    list below 16 vehicles and a near-pair list from 16 on: two groups flying through each
+    other (the closest pairs are far apart at the start), some vehicles on the ground at times,
+    give the brute-force minimum over every airborne pair and step."""
     from testbed.truth import Truth
 
     for seed in range(3):
         rng = np.random.default_rng(seed)
-        n = 30
+        half = n // 2
         truth = Truth(tuple(f"v{i}" for i in range(n)), np.full(3, -50.0), np.full(3, 50.0),
                       history_every=0)
-        pos = np.column_stack([np.repeat([0.0, 4.0], 15), rng.uniform(0, 3, n), rng.uniform(0, 3, n)])
-        vel = np.repeat([[0.01, 0.0, 0.0], [-0.01, 0.0, 0.0]], 15, axis=0)
+        pos = np.column_stack([np.repeat([0.0, 4.0], half), rng.uniform(0, 3, n), rng.uniform(0, 3, n)])
+        vel = np.repeat([[0.01, 0.0, 0.0], [-0.01, 0.0, 0.0]], half, axis=0)
         best = np.inf
-        for _ in range(400):
+        for k in range(400):
             pos = pos + vel + rng.normal(0.0, 0.002, pos.shape)
             z = np.zeros((n, 3))
-            truth.record(0.0, pos, np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)), z, z)
+            in_air = rng.random(n) > 0.3 if k % 2 else np.ones(n, dtype=bool)
+            truth.record(0.0, pos, np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)), z, z, in_air=in_air)
             d = np.linalg.norm(pos[:, None] - pos[None], axis=2)
+            d[~(in_air[:, None] & in_air[None, :])] = np.inf
             best = min(best, d[np.triu_indices(n, 1)].min())
         assert truth.min_separation_m == pytest.approx(best, abs=1e-12)
+
+
+def test_truth_history_keeps_every_record_across_its_preallocated_chunks():
+    """The history is written into preallocated chunks: 5000 records of 3 vehicles (several
+    chunks) come back exactly, in order, every second one when ``history_every`` is 2."""
+    from testbed.truth import Truth
+
+    rng = np.random.default_rng(0)
+    n, k = 3, 5000
+    states = rng.normal(size=(k, n, 13))
+    for every in (1, 2):
+        truth = Truth(tuple("abc"), np.full(3, -50.0), np.full(3, 50.0), history_every=every)
+        for j in range(k):
+            s = states[j]
+            truth.record(j * 0.01, s[:, 0:3], s[:, 3:7], s[:, 7:10], s[:, 10:13],
+                         packed=s if every == 1 else None)  # the world's packed read, or not
+        h = truth.history()
+        kept = states[::every]
+        assert len(truth._chunks) > 1  # the records span chunks
+        np.testing.assert_array_equal(h.times, np.arange(0, k, every) * 0.01)
+        np.testing.assert_array_equal(h.positions, kept[:, :, 0:3])
+        np.testing.assert_array_equal(h.quaternions, kept[:, :, 3:7])
+        np.testing.assert_array_equal(h.velocities, kept[:, :, 7:10])
+        np.testing.assert_array_equal(h.angular_velocities, kept[:, :, 10:13])
+        np.testing.assert_array_equal(truth.state().positions, states[-1][:, 0:3])
+
+
+def test_room_exit_recorded_once_per_exit_with_its_time_and_position():
+    """A vehicle leaving the room is recorded when it leaves, once per exit (not on every step
+    outside); leaving again after coming back is a new exit; the other vehicle never leaves."""
+    from testbed.truth import Truth
+
+    truth = Truth(("a", "b"), np.array([-1.0, -1.0, 0.0]), np.array([1.0, 1.0, 2.0]), history_every=0)
+    xs = np.concatenate([np.linspace(0.0, 1.5, 16), np.linspace(1.5, 0.0, 16), np.linspace(0.0, -1.5, 16)])
+    z, q = np.zeros((2, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (2, 1))
+    for k, x in enumerate(xs):
+        truth.record(0.1 * k, np.array([[x, 0.0, 1.0], [0.0, 0.5, 1.0]]), q, z, z)
+    assert [(e.vehicle, round(e.time, 6)) for e in truth.room_exits] == [("a", 1.1), ("a", 4.3)]
+    assert truth.room_exits[0].position == pytest.approx((xs[11], 0.0, 1.0))
