@@ -156,5 +156,5 @@ def true_violation(prob: AgentProblem, own: np.ndarray, obst: Obstacles | None) 
         return out
     dist = norm3(obst.offsets(own))  # (M, S, 2)
     dist[:, prob.skip] = np.inf
-    short = np.maximum(obst.radius - dist.min(axis=2), 0.0).max(axis=0)  # (S,)
+    short = np.maximum(obst.radius - np.minimum(dist[..., 0], dist[..., 1]), 0.0).max(axis=0)
     return short.reshape(prob.T, -1).max(axis=1)  # the segments of a step are consecutive

@@ -191,7 +191,8 @@ def solve_qp(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
         w = _normals(d_nom)
         w[..., 2] *= obst.scale[:, 2, None]  # (M, S, 3): row direction in world offsets
         sq = d_nom * d_nom
-        near2 = (sq[..., 0] + sq[..., 1] + sq[..., 2]).min(axis=2)
+        both = sq[..., 0] + sq[..., 1] + sq[..., 2]  # (M, S, 2): a min over 2 is cheaper by hand
+        near2 = np.minimum(both[..., 0], both[..., 1])
         sel = (near2 < (obst.radius + s.avoid_margin) ** 2) & need
         const = p0 + prob.seg_t[..., None] * v0  # (S, 2, 3) free motion of the check points
         # w . (p_own - p_other) >= R  ->  -w . (seg_gp U) <= w . (const - p_other) - R

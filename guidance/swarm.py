@@ -136,7 +136,8 @@ class _State:
         self._box(j)
 
     def _box(self, j: int) -> None:
-        self.box_lo[j], self.box_hi[j] = self.pts[j].min(axis=(0, 1)), self.pts[j].max(axis=(0, 1))
+        flat = self.pts[j].reshape(-1, 3)
+        self.box_lo[j], self.box_hi[j] = flat.min(axis=0), flat.max(axis=0)
 
     def set_trajectory(self, j: int, tr: Trajectory) -> None:
         self.traj[j] = tr
@@ -193,7 +194,7 @@ def _obstacles(st: _State, j: int) -> Obstacles | None:
     ids = ids[ids != j]
     if ids.size:  # near at the same time, not only in space
         d = norm3((st.pts[j][None] - st.pts[ids]) * [1, 1, prob.zscale])
-        ids = ids[d.min(axis=(1, 2)) < reach + s.vmax * float(prob.pred.dts.max())]
+        ids = ids[d.reshape(ids.size, -1).min(axis=1) < reach + s.vmax * float(prob.pred.dts.max())]
     bars = np.flatnonzero(sp.bar_mask[j]) if sp.bars_xy.shape[0] else np.zeros(0, int)
     if bars.size:
         bgap = np.maximum(0.0, np.maximum(sp.bars_xy - hi_j[:2], lo_j[:2] - sp.bars_xy))
