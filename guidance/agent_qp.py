@@ -197,7 +197,9 @@ def solve_qp(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
         const = p0 + prob.seg_t[..., None] * v0  # (S, 2, 3) free motion of the check points
         # w . (p_own - p_other) >= R  ->  -w . (seg_gp U) <= w . (const - p_other) - R
         w_t = np.ascontiguousarray(w.transpose(1, 2, 0))  # (S, 3, M): batched products over S
-        other = sum(obst.pts[..., c] * w[:, :, c, None] for c in range(3))  # (M, S, 2)
+        o_pts = obst.pts
+        other = (o_pts[..., 0] * w[:, :, 0, None] + o_pts[..., 1] * w[:, :, 1, None]
+                 + o_pts[..., 2] * w[:, :, 2, None])  # (M, S, 2)
         rhs_all = np.matmul(const, w_t).transpose(2, 0, 1) - other - obst.radius[..., None]
     n_max = n_u + 2 + t_count
     lb, ub = np.zeros(n_max), np.full(n_max, _BIG)
