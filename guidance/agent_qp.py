@@ -356,7 +356,8 @@ def _lazy_violations(prob: AgentProblem, pos: np.ndarray, u: np.ndarray, vel: np
     f_count = prob.face_off.size
     start = 2 * n3
     for x, bound in ((u, prob.settings.umax), (vel, prob.settings.vmax)):
-        over = np.flatnonzero((x * x).sum(axis=1) > (bound * (1 + _NORM_RTOL)) ** 2)
+        sq = x * x  # the sum over 3 columns by hand: numpy's small-axis reduction is slower
+        over = np.flatnonzero(sq[:, 0] + sq[:, 1] + sq[:, 2] > (bound * (1 + _NORM_RTOL)) ** 2)
         if over.size:
             block = out[start:start + x.shape[0] * f_count].reshape(x.shape[0], f_count)
             block[over] = x[over] @ prob.nrm_t > prob.face_off * bound
