@@ -143,9 +143,10 @@ class Controller:
         self._mixer = mixer(model)
         n = self.n
         # The attitude setpoint the position control holds between its updates (PX4's
-        # vehicle_attitude_setpoint): thrust magnitude (N,) N, and thrust axis and heading (N, 6)
-        # in the body frame of the attitude it was computed at, with their cross-product
-        # matrices (N, 6, 3) (column 6 of the buffer stays 0) to carry them to the present.
+        # vehicle_attitude_setpoint): thrust magnitude (N,) N, and thrust axis and heading in the
+        # body frame of the attitude it was computed at (N, 8; _AXES_ORDER, columns 6-7 stay 0:
+        # a zero for the cross products, a whole complex pair), with their cross-product
+        # matrices (N, 6, 3) to carry them to the present.
         self._thrust = np.zeros(n)
         self._axes = np.zeros((n, 8))
         self._axes[:, 4] = self._axes[:, 2] = 1.0  # level, heading along body x
@@ -165,7 +166,7 @@ class Controller:
         self.last_collective = self._wrench[:, 0]
 
     def _attitude_error(self, u: np.ndarray) -> np.ndarray:
-        """Body-frame attitude error (N, 3), rad-like, yaw part times -1/2 (the -2 is in the yaw
+        """Body-frame attitude error (N, 3), rad-like, yaw part negated (the sign is in the yaw
         gain): ``2 sign(w) v`` of the error quaternion from the present attitude to the desired
         one, ``u`` (N, 8) = the axes (see ``_AXES_ORDER``) of the thrust axis and the heading
         (normal to it, any length) in the present body frame, with the yaw part weighted down

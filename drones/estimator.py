@@ -135,7 +135,7 @@ class Estimator:
     # --- outputs ---
     @property
     def rotation(self) -> np.ndarray:
-        """Estimated attitude (N, 3, 3), body to world (do not modify)."""
+        """Estimated attitude (N, 3, 3), body to world, at :attr:`time` (do not modify)."""
         return self._rot
 
     @property
@@ -191,7 +191,8 @@ class Estimator:
             self._r_raw = quat_to_matrix(matrix_to_quat(self._r_raw))
         self._rot = self._corr @ self._r_raw
         # the mean rotation over the interval (midpoint rule) takes the mean force to the world
-        a_world = np.matmul(rot_then + self._rot, a_body[:, :, None])[:, :, 0]  # twice it
+        # (twice the mean acceleration: the 1/2 is in the constants below)
+        a_world = np.matmul(rot_then + self._rot, a_body[:, :, None])[:, :, 0]
         a_world += self._2g
         self.position += (self.velocity + (0.25 * T) * a_world) * T
         self.velocity += (0.5 * T) * a_world
@@ -239,21 +240,20 @@ class Estimator:
             rejected.append((vehicles[~finite], np.full(int((~finite).sum()), np.nan)))
             vehicles, capture_times, arrival = vehicles[finite], capture_times[finite], arrival[finite]
             positions, quaternions = positions[finite], quaternions[finite]
-        if len(vehicles) > 1 and np.any(capture_times[1:] < capture_times[:-1]):
-            order = np.argsort(capture_times, kind="stable")
-            vehicles, capture_times = vehicles[order], capture_times[order]
-            positions, quaternions, arrival = positions[order], quaternions[order], arrival[order]
         if len(vehicles) == 1 or len(vehicles) and np.bincount(vehicles).max() == 1:
             rejected.append(self._fuse_unique(now, vehicles, capture_times, positions, quaternions,
                                               arrival, gate_m))
         elif len(vehicles):
-            # Several poses of one vehicle in one call are fused in capture order, one round each.
-            remaining = np.ones(len(vehicles), dtype=bool)
-            while remaining.any():
-                idx = np.flatnonzero(remaining)
-                _, first = np.unique(vehicles[idx], return_index=True)
-                take = idx[first]
-                remaining[take] = False
+            # Several poses of one vehicle: fused in rounds, each vehicle's k-th pose in capture
+            # order in round k (each round sorted by vehicle).
+            order = np.lexsort((capture_times, vehicles))
+            v_sorted = vehicles[order]
+            index = np.arange(len(order))
+            starts = np.ones(len(order), dtype=bool)
+            starts[1:] = v_sorted[1:] != v_sorted[:-1]
+            rank = index - np.maximum.accumulate(np.where(starts, index, 0))
+            for k in range(int(rank.max()) + 1):
+                take = order[rank == k]
                 rejected.append(self._fuse_unique(now, vehicles[take], capture_times[take],
                                                   positions[take], quaternions[take], arrival[take],
                                                   gate_m))

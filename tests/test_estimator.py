@@ -186,3 +186,26 @@ def test_the_innovation_gate_rejects_far_and_non_finite_poses_at_fusion():
     # without the gate the far pose is fused
     assert est.fuse(t, np.array([0]), np.array([t - 0.005]), z[:1], np.array([[0.0, 0, 0, 1]])) is None
     assert est.position[0, 0] > before[0, 0] + 0.05
+
+
+def test_several_poses_of_a_vehicle_in_one_call_fuse_in_capture_order():
+    """Two frames arrived within one filter period (radio jitter): one call with both fuses
+    each vehicle's poses in capture order, as two calls one frame each would."""
+    rng = np.random.default_rng(11)
+    n = 3
+    vel = rng.normal(0, 0.5, (n, 3))
+    ests = [Estimator(n, DT), Estimator(n, DT)]
+    for est in ests:
+        _fly(est, 0.0, 1.0, vel)
+    t = 1.0
+    t1, t2 = t - 0.012, t - 0.004
+    z1, z2 = vel * t1 + 0.002, vel * t2 - 0.002
+    q = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
+    # one call, newest first and vehicles mixed; vehicle 2 has only its older pose
+    ests[0].fuse(t, np.array([1, 0, 2, 0, 1]), np.array([t2, t2, t1, t1, t1]),
+                 np.array([z2[1], z2[0], z1[2], z1[0], z1[1]]), q[[0, 0, 0, 0, 0]])
+    ests[1].fuse(t, np.arange(n), np.full(n, t1), z1, q)
+    ests[1].fuse(t, np.array([0, 1]), np.full(2, t2), z2[:2], q[:2])
+    for name in ("position", "velocity", "last_capture", "latency_sum"):
+        assert np.allclose(getattr(ests[0], name), getattr(ests[1], name), rtol=0, atol=1e-9), name
+    assert (ests[0].dropped_old == 0).all() and (ests[0].latency_count == ests[1].latency_count).all()
