@@ -77,6 +77,8 @@ __all__ = ["LabConfig", "Lab", "GroundPoses", "VehicleState"]
 
 log = logging.getLogger(__name__)
 
+_EPS_T = 1e-9  # s, as testbed.vicon
+
 
 @dataclass(frozen=True)
 class LabConfig:
@@ -211,15 +213,16 @@ class Lab:
         if vicon.due(t):
             vicon.update(t, world.positions, world.quaternions, self._previous)
         self._previous = (t, world.positions, world.quaternions)  # arrays replaced, never written
-        arrived = vicon.arrived(t)
-        if len(arrived):
+        if vicon.next_arrival_time <= t + _EPS_T:
+            arrived = vicon.arrived(t)
             self._ground_update(arrived)
             if self.mocap_link is None:
                 onboard.receive_mocap(arrived.vehicle, arrived.capture_times, arrived.positions,
                                       arrived.quaternions, arrival_times=arrived.arrival_times)
             else:  # the ground forwards each pose the moment it arrives
-                self.mocap_link.send_many(arrived.arrival_times, arrived.vehicle,
-                                          [_pose_payload(arrived, k) for k in range(len(arrived))])
+                at = arrived.arrival_times  # in arrival order: one time if first and last agree
+                self.mocap_link.send_many(float(at[0]) if at[0] == at[-1] else at, arrived.vehicle,
+                                          _pose_payloads(arrived))
         self._deliver(t)
         gyro, accel = self.imu.measure(world.rotations, world.angular_velocities, world.accelerations)
         commands = onboard.step(t, gyro, accel)
@@ -242,28 +245,31 @@ class Lab:
         # Samples are in arrival order: the last one of each vehicle is its newest.
         v = s.vehicle
         newer = s.capture_times >= self._g_cap[v]
-        v, rows = v[newer], np.flatnonzero(newer)
-        self._g_pos[v] = s.positions[rows]
-        self._g_quat[v] = s.quaternions[rows]
-        self._g_cap[v] = s.capture_times[rows]
-        self._g_arr[v] = s.arrival_times[rows]
+        if np.count_nonzero(newer) == len(v):  # the usual case: one new frame
+            p, q, cap, arr = s.positions, s.quaternions, s.capture_times, s.arrival_times
+        else:
+            v, rows = v[newer], np.flatnonzero(newer)
+            p, q = s.positions[rows], s.quaternions[rows]
+            cap, arr = s.capture_times[rows], s.arrival_times[rows]
+        self._g_pos[v] = p
+        self._g_quat[v] = q
+        self._g_cap[v] = cap
+        self._g_arr[v] = arr
         self._g_valid[v] = True
 
     def _deliver(self, t: float) -> None:
         onboard = self.onboard
-        packets = self.radio.deliver(t)
-        if packets:
-            vehicles, payloads, sent, arrived = zip(*packets)
-            p, v, a, yaw = zip(*payloads)
-            onboard.set_setpoints(np.array(vehicles), np.array(p), np.array(v), np.array(a),
-                                  np.array(yaw), stamps=np.array(sent), arrival_times=np.array(arrived))
+        d = self.radio.deliver_arrays(t)
+        if len(d):
+            s = np.asarray(d.payloads)  # (K, 10) rows of [position, velocity, acceleration, yaw]
+            onboard.set_setpoints(d.vehicle, s[:, 0:3], s[:, 3:6], s[:, 6:9], s[:, 9],
+                                  stamps=d.sent_time, arrival_times=d.delivery_time)
         if self.mocap_link is not None:
-            poses = self.mocap_link.deliver(t)
-            if poses:
-                vehicles, payloads, _, arrived = zip(*poses)
-                tc, p, q = zip(*payloads)
-                onboard.receive_mocap(np.array(vehicles), np.array(tc), np.array(p), np.array(q),
-                                      arrival_times=np.array(arrived))
+            d = self.mocap_link.deliver_arrays(t)
+            if len(d):
+                s = np.asarray(d.payloads)  # (K, 8) rows of [capture time, position, quaternion]
+                onboard.receive_mocap(d.vehicle, s[:, 0], s[:, 1:4], s[:, 4:8],
+                                      arrival_times=d.delivery_time)
 
     # --- commands ---
     def _select(self, names: Sequence[str] | str | None) -> np.ndarray:
@@ -322,10 +328,10 @@ class Lab:
         vel = np.zeros((k, 3)) if velocities is None else np.asarray(velocities, float).reshape(k, 3)
         acc = np.zeros((k, 3)) if accelerations is None else np.asarray(accelerations, float).reshape(k, 3)
         yaw = np.zeros(k) if yaws is None else np.asarray(yaws, dtype=float).reshape(k)
-        if not (np.isfinite(pos).all() and np.isfinite(vel).all() and np.isfinite(acc).all()
-                and np.isfinite(yaw).all()):
+        rows = np.column_stack((pos, vel, acc, yaw))  # the radio payloads, one row a vehicle
+        if not np.isfinite(rows).all():
             raise ValueError("setpoints must be finite numbers")
-        return self.radio.send_many(self.time, idx, list(zip(pos, vel, acc, yaw.tolist())))
+        return self.radio.send_many(self.time, idx, rows)
 
     # --- what the ground sees ---
     def poses(self) -> GroundPoses:
@@ -389,6 +395,7 @@ class Lab:
         self.close()
 
 
-def _pose_payload(s: ViconSamples, k: int) -> tuple[float, np.ndarray, np.ndarray]:
-    """The radio payload forwarding sample ``k`` of ``s``: (capture time, position, quaternion)."""
-    return (float(s.capture_times[k]), s.positions[k], s.quaternions[k])
+def _pose_payloads(s: ViconSamples) -> np.ndarray:
+    """The radio payloads forwarding the samples ``s``: (M, 8) rows of [capture time s,
+    position m, quaternion xyzw]."""
+    return np.column_stack((s.capture_times, s.positions, s.quaternions))

@@ -31,6 +31,11 @@ API::
     radio.send_many(t, vehicles, payloads) -> (K,) bool
     for d in radio.deliver(t):                     # pops packets due by t, in delivery order
         d.vehicle, d.payload, d.sent_time, d.delivery_time
+    d = radio.deliver_arrays(t)                    # the same as arrays (Deliveries): vehicle,
+                                                   # payloads, sent_time, delivery_time
+
+Queued packets are kept as one batch per send call (arrays sorted by delivery time), so a
+call to 200 vehicles costs a few numpy calls, not 200 queue operations.
 
 ``payload`` is any Python object, passed through untouched (not copied). Randomness only from the
 Generator given (give each link its own, e.g. ``rng.spawn``).
@@ -39,7 +44,6 @@ Generator given (give each link its own, e.g. ``rng.spawn``).
 from __future__ import annotations
 
 import heapq
-import itertools
 import logging
 import math
 from dataclasses import dataclass, field
@@ -49,11 +53,12 @@ import numpy as np
 
 from drones.config import spec
 
-__all__ = ["RadioConfig", "RadioOutage", "RadioLink", "Delivery"]
+__all__ = ["RadioConfig", "RadioOutage", "RadioLink", "Delivery", "Deliveries"]
 
 log = logging.getLogger(__name__)
 
 _EPS_T = 1e-9  # s
+_BLOCK = 1024  # uniforms drawn at once
 
 
 @dataclass(frozen=True)
@@ -109,6 +114,46 @@ class Delivery(NamedTuple):
     delivery_time: float
 
 
+@dataclass(frozen=True)
+class Deliveries:
+    """Packets delivered, in delivery order (ties in send order), as arrays of M rows:
+    ``vehicle`` (M,) int; ``payloads`` the M payloads (rows of the array given to
+    :meth:`RadioLink.send_many`, or a list); ``sent_time``, ``delivery_time`` (M,) s."""
+
+    vehicle: np.ndarray
+    payloads: Any
+    sent_time: np.ndarray
+    delivery_time: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.vehicle)
+
+
+_NONE = Deliveries(np.zeros(0, dtype=np.intp), (), np.zeros(0), np.zeros(0))
+for _a in (_NONE.vehicle, _NONE.sent_time, _NONE.delivery_time):
+    _a.flags.writeable = False
+
+
+@dataclass
+class _Batch:
+    """The packets of one send call still in flight, sorted by delivery time (``last`` the
+    latest, s); packet ``k`` is the call's ``rows[k]``-th (None: the k-th), sequence number
+    ``base + rows[k]``; ``cursor`` is the first not yet delivered."""
+
+    when: np.ndarray
+    base: int
+    rows: np.ndarray | None
+    vehicle: np.ndarray
+    sent: np.ndarray
+    payloads: Any
+    last: float
+    cursor: int = 0
+
+    def seq(self, k: int) -> int:
+        """Sequence number of packet ``k``."""
+        return self.base + (k if self.rows is None else int(self.rows[k]))
+
+
 class RadioLink:
     """Packets from the ground to ``n_vehicles`` vehicles (see the module docstring)."""
 
@@ -124,8 +169,10 @@ class RadioLink:
         self._rng = rng
         # each vehicle's bursts on its own stream: queries never shift any other draw
         self._burst_rngs = rng.spawn(self.n_vehicles) if config.burst_rate_hz > 0.0 else []
-        self._heap: list[tuple[float, int, Delivery]] = []
-        self._seq = itertools.count()
+        # one entry per send call still in flight: (next delivery time, its sequence number, batch)
+        self._heap: list[tuple[float, int, _Batch]] = []
+        self._next_seq = 0  # packets sent so far: the sequence number of the next
+        self._queued = 0
         self._last_delivery = np.full(self.n_vehicles, -math.inf)
         self._last_send = -math.inf
         self._outages = [self._resolve(o) for o in config.outages]
@@ -138,6 +185,8 @@ class RadioLink:
                 self._burst_end[i] = self._burst_start[i] + g.exponential(config.burst_mean_s)
         self.sent = np.zeros(self.n_vehicles, dtype=np.int64)
         self.lost = np.zeros(self.n_vehicles, dtype=np.int64)
+        self._u_block = np.zeros(0)
+        self._u_next = 0
 
     def _resolve(self, o: RadioOutage) -> tuple[int, float, float]:
         if isinstance(o.vehicle, str):
@@ -182,40 +231,56 @@ class RadioLink:
             raise ValueError(f"{k} vehicles for {len(payloads)} payloads")
         if k == 0:
             return np.zeros(0, dtype=bool)
-        if v.min() < 0 or v.max() >= self.n_vehicles:
-            bad = int(v[(v < 0) | (v >= self.n_vehicles)][0])
-            raise IndexError(f"vehicle {bad} out of range 0..{self.n_vehicles - 1}")
-        times = np.broadcast_to(np.asarray(t, dtype=float), (k,))
-        if times[0] < self._last_send - _EPS_T or (k > 1 and np.any(np.diff(times) < -_EPS_T)):
-            raise ValueError(f"time went backwards: send at {times.min()} s after "
-                             f"{max(self._last_send, float(times[0]))} s")
-        self._last_send = float(times[-1])
+        n = self.n_vehicles
+        vl = v.tolist()  # small batches: Python's min, max and set beat numpy's reductions
+        if min(vl) < 0 or max(vl) >= n:
+            bad = next(i for i in vl if not 0 <= i < n)
+            raise IndexError(f"vehicle {bad} out of range 0..{n - 1}")
+        if isinstance(t, float) or np.ndim(t) == 0:
+            first = last = float(t)
+            tl = [first] * k
+        else:
+            ta = np.asarray(t, dtype=float).reshape(-1)
+            if len(ta) not in (1, k):
+                raise ValueError(f"{len(ta)} send times for {k} packets")
+            if len(ta) > 1 and np.any(np.diff(ta) < -_EPS_T):
+                raise ValueError(f"time went backwards: send at {ta.min()} s after {ta[0]} s")
+            tl = ta.tolist() if len(ta) == k else ta.tolist() * k
+            first, last = tl[0], tl[-1]
+        if first < self._last_send - _EPS_T:
+            raise ValueError(f"time went backwards: send at {first} s after {self._last_send} s")
+        self._last_send = last
         cfg = self.config
-        unique = k == 1 or len(np.unique(v)) == k  # one packet per vehicle (the usual case)
-        if unique:
+        unique = k == 1 or len(set(vl)) == k  # one packet per vehicle (the usual case)
+        if k == 1:
+            self.sent[vl[0]] += 1
+        elif unique:
             self.sent[v] += 1
         else:
             np.add.at(self.sent, v, 1)
-        # fixed draw order per call, lost or not
-        ok = self._rng.random(k) >= cfg.loss_probability
-        when = times + cfg.latency_s
+        # fixed draw order per call, lost or not: K loss uniforms, then K jitter uniforms
+        u = self._uniforms(2 * k)
+        ok = u[:k] >= cfg.loss_probability
+        sent = np.array(tl)
+        when = sent + cfg.latency_s
         if cfg.jitter_s > 0.0:
-            when = when + self._rng.uniform(-cfg.jitter_s, cfg.jitter_s, k)
+            when += -cfg.jitter_s + (cfg.jitter_s + cfg.jitter_s) * u[k:]
         faults = self.faults
         if cfg.burst_rate_hz > 0.0 or faults is not None or self._outages:
             for j in range(k):
-                tj, vj = float(times[j]), int(v[j])
-                if ok[j] and (self.link_down(tj, vj) or (faults is not None and faults.lose(tj, vj))):
+                if ok[j] and (self.link_down(tl[j], vl[j]) or
+                              (faults is not None and faults.lose(tl[j], vl[j]))):
                     ok[j] = False
         keep = ok
         if faults is not None:
-            extra = np.array([faults.extra_delay(float(tj)) for tj in times])
+            extra = np.array([faults.extra_delay(tj) for tj in tl])
             when = when + extra
             keep = ok & (extra <= 0.0)  # a reorder window: late, free to overtake or be overtaken
-        all_ok = bool(ok.all())
+        n_ok = int(np.count_nonzero(ok))
+        all_ok = n_ok == k
         if not all_ok:
             np.add.at(self.lost, v[~ok], 1)
-        if not cfg.reorder and keep.any():
+        if not cfg.reorder and (n_ok if keep is ok else np.count_nonzero(keep)):
             if unique and all_ok and keep is ok:
                 when = np.maximum(when, self._last_delivery[v])
                 self._last_delivery[v] = when
@@ -227,20 +292,79 @@ class RadioLink:
                 for j in np.flatnonzero(keep):
                     when[j] = max(when[j], self._last_delivery[v[j]])
                     self._last_delivery[v[j]] = when[j]
-        push, seq, heap = heapq.heappush, self._seq, self._heap
-        vl, tl, wl = v.tolist(), times.tolist(), when.tolist()
-        for j in (range(k) if all_ok else np.flatnonzero(ok).tolist()):
-            push(heap, (wl[j], next(seq), Delivery(vl[j], payloads[j], tl[j], wl[j])))
+        self._queue_batch(v, payloads, sent, when, None if all_ok else np.flatnonzero(ok))
         return ok
+
+    def _queue_batch(self, v: np.ndarray, payloads: Sequence[Any], sent: np.ndarray,
+                     when: np.ndarray, rows: np.ndarray | None) -> None:
+        """Queue the packets ``rows`` (None: all) of one call as one batch sorted by delivery
+        time, ties in send order (the order a per-packet queue would give)."""
+        base = self._next_seq
+        self._next_seq += len(v)
+        if rows is None and len(v) > 1:
+            rows = np.argsort(when, kind="stable")
+        elif rows is not None:
+            if len(rows) == 0:
+                return
+            rows = rows[np.argsort(when[rows], kind="stable")]
+        if rows is None:  # a single packet
+            b = _Batch(when, base, None, v, sent, payloads, float(when[0]))
+        else:
+            pl = payloads[rows] if isinstance(payloads, np.ndarray) else [payloads[j] for j in rows.tolist()]
+            b = _Batch(when[rows], base, rows, v[rows], sent[rows], pl, float(when[rows[-1]]))
+        heapq.heappush(self._heap, (float(b.when[0]), base + (0 if rows is None else int(rows[0])), b))
+        self._queued += len(b.when)
+
+    def _uniforms(self, m: int) -> np.ndarray:
+        """The next ``m`` uniforms on [0, 1) of this link's generator, drawn ahead in blocks
+        and consumed in order: the same doubles, in the same order, as one ``random`` call
+        per need (``uniform(a, b)`` is ``a + (b - a) * random()``), at one generator call per
+        few hundred packets."""
+        i = self._u_next
+        if i + m > len(self._u_block):
+            self._u_block = np.concatenate((self._u_block[i:], self._rng.random(max(_BLOCK, m))))
+            i = 0
+        self._u_next = i + m
+        return self._u_block[i:i + m]
 
     def deliver(self, t: float) -> list[Delivery]:
         """Pop every packet due by ``t`` s, in delivery order (ties in send order)."""
-        out = []
-        while self._heap and self._heap[0][0] <= t + _EPS_T:
-            out.append(heapq.heappop(self._heap)[2])
-        return out
+        d = self.deliver_arrays(t)
+        return [Delivery(*row) for row in zip(d.vehicle.tolist(), d.payloads, d.sent_time.tolist(),
+                                              d.delivery_time.tolist())]
+
+    def deliver_arrays(self, t: float) -> "Deliveries":
+        """:meth:`deliver` as arrays (no object per packet): the packets due by ``t`` s."""
+        heap = self._heap
+        if not heap or heap[0][0] > t + _EPS_T:
+            return _NONE
+        parts = []
+        due = t + _EPS_T
+        while heap and heap[0][0] <= due:
+            b = heapq.heappop(heap)[2]
+            c = b.cursor
+            j = len(b.when) if b.last <= due else c + int(b.when[c:].searchsorted(due, side="right"))
+            parts.append((b, c, j))
+            if j < len(b.when):
+                b.cursor = j
+                heapq.heappush(heap, (float(b.when[j]), b.seq(j), b))
+        self._queued -= sum(j - c for _, c, j in parts)
+        if len(parts) == 1:
+            b, c, j = parts[0]
+            return Deliveries(b.vehicle[c:j], b.payloads[c:j], b.sent[c:j], b.when[c:j])
+        when = np.concatenate([b.when[c:j] for b, c, j in parts])
+        seq = np.concatenate([b.base + (np.arange(c, j) if b.rows is None else b.rows[c:j])
+                              for b, c, j in parts])
+        order = np.lexsort((seq, when))
+        if all(isinstance(b.payloads, np.ndarray) for b, _, _ in parts):
+            pl = np.concatenate([b.payloads[c:j] for b, c, j in parts])[order]
+        else:
+            flat = [x for b, c, j in parts for x in b.payloads[c:j]]
+            pl = [flat[i] for i in order.tolist()]
+        return Deliveries(np.concatenate([b.vehicle[c:j] for b, c, j in parts])[order], pl,
+                          np.concatenate([b.sent[c:j] for b, c, j in parts])[order], when[order])
 
     @property
     def in_flight(self) -> int:
         """Packets sent and not yet delivered."""
-        return len(self._heap)
+        return self._queued

@@ -118,83 +118,124 @@ class Truth:
     min_separation_m: float = float("inf")
     min_separation_time: float = float("nan")
     min_separation_pair: tuple[str, str] = ("", "")
-    _state: TrueState | None = None
-    _hist: list[tuple] = field(default_factory=list)
-    _outside: np.ndarray | None = None
+    _latest: tuple | None = None  # (time, positions, quaternions, velocities, angular velocities)
+    _chunks: list[np.ndarray] = field(default_factory=list)  # history, (C, N, 13) each
+    _chunk_times: list[np.ndarray] = field(default_factory=list)
+    _fill: int = 0  # records in the last chunk
+    _outside: np.ndarray | None = None  # who was outside the room at the last record (None: nobody)
     _count: int = 0
     _built: np.ndarray | None = None  # positions at the last near-pair list build
     _near: tuple[np.ndarray, np.ndarray] = (np.zeros(0, int), np.zeros(0, int))
+    _all_pairs: tuple[np.ndarray, np.ndarray] | None = None  # (i < j) index pairs, few vehicles
 
     def record(self, time: float, positions, quaternions, velocities, angular_velocities,
-               in_air: np.ndarray | None = None) -> None:
-        """Called by the world after each physics step with the true states."""
-        self._state = TrueState(time, positions, quaternions, velocities, angular_velocities)
-        outside = np.any((positions < self.room_lo) | (positions > self.room_hi), axis=1)
-        if self._outside is None:
-            self._outside = np.zeros(len(positions), dtype=bool)
-        new = outside & ~self._outside
-        for i in np.flatnonzero(new):
-            self.room_exits.append(RoomExit(time, self.names[i], tuple(positions[i].tolist())))
-        self._outside = outside
+               in_air: np.ndarray | None = None, packed: np.ndarray | None = None) -> None:
+        """Called by the world after each physics step with the true states; ``packed``, if
+        given, is the same states as one (N, >= 13) array whose first columns are position,
+        quaternion, velocity, angular velocity (the world's read buffer: one copy, not four)."""
+        self._latest = (time, positions, quaternions, velocities, angular_velocities)
+        out = (positions < self.room_lo) | (positions > self.room_hi)
+        if np.count_nonzero(out):  # (count_nonzero: no reduction machinery on small arrays)
+            outside = out.any(axis=1)
+            new = outside if self._outside is None else outside & ~self._outside
+            for i in np.flatnonzero(new):
+                self.room_exits.append(RoomExit(time, self.names[i], tuple(positions[i].tolist())))
+            self._outside = outside
+        else:
+            self._outside = None  # everyone inside
         if self.history_every and self._count % self.history_every == 0:
-            self._hist.append((time, positions.copy(), quaternions.copy(), velocities.copy(),
-                               angular_velocities.copy()))
+            self._store(time, positions, quaternions, velocities, angular_velocities, packed)
         if len(positions) > 1:
             self._separation(time, positions, in_air)
         self._count += 1
 
+    def _store(self, time: float, positions, quaternions, velocities, angular_velocities,
+               packed: np.ndarray | None) -> None:
+        """Copy one record into the preallocated history (chunks of about 0.5 MB: no arrays
+        made per record)."""
+        if not self._chunks or self._fill == len(self._chunk_times[-1]):
+            n = len(positions)
+            rows = max(16, min(4096, (1 << 19) // (104 * n)))
+            self._chunks.append(np.empty((rows, n, 13)))
+            self._chunk_times.append(np.empty(rows))
+            self._fill = 0
+        row, k = self._chunks[-1][self._fill], self._fill
+        if packed is not None:
+            row[:] = packed[:, :13]
+        else:
+            row[:, 0:3] = positions
+            row[:, 3:7] = quaternions
+            row[:, 7:10] = velocities
+            row[:, 10:13] = angular_velocities
+        self._chunk_times[-1][k] = time
+        self._fill = k + 1
+
     def _separation(self, time: float, positions: np.ndarray, in_air) -> None:
         n = len(positions)
-        if n >= _NEAR_FROM and self.min_separation_m < _LIST_M - _MARGIN_M:
-            # Only near pairs can lower the minimum: a Verlet list of the pairs within _LIST_M,
-            # rebuilt when a vehicle has moved half the margin; a pair outside it is farther
-            # than _LIST_M - _MARGIN_M, above the minimum already seen.
+        if n < _NEAR_FROM:  # every pair, from a fixed index list
+            if self._all_pairs is None:
+                self._all_pairs = np.triu_indices(n, 1)
+            a, b = self._all_pairs
+        elif self.min_separation_m < _LIST_M - _MARGIN_M:
+            # Only near pairs can lower the minimum: a Verlet list of the pairs within the
+            # minimum so far plus _MARGIN_M (at most _LIST_M), rebuilt when a vehicle has moved
+            # half the margin; until then a pair outside it stays farther than the minimum at
+            # the build, which can only have fallen since.
             if self._built is None or float(((positions - self._built) ** 2).sum(axis=1).max()) > (
                     0.5 * _MARGIN_M) ** 2:
                 self._built = positions.copy()
-                self._near = _pairs_within(positions, _LIST_M)
+                self._near = _pairs_within(positions, min(_LIST_M, self.min_separation_m + _MARGIN_M))
             a, b = self._near
-            if in_air is not None:
-                both = in_air[a] & in_air[b]
-                a, b = a[both], b[both]
-            if len(a) == 0:
-                return
-            d = np.take(positions, a, axis=0) - np.take(positions, b, axis=0)
-            d2 = np.einsum("ij,ij->i", d, d)
-            k = int(np.argmin(d2))
-            i, j, dist = int(a[k]), int(b[k]), float(np.sqrt(d2[k]))
         else:
-            sel = np.arange(n) if in_air is None else np.flatnonzero(in_air)
-            if len(sel) < 2:
-                return
-            p = positions[sel]
-            sq = np.einsum("ij,ij->i", p, p)
-            d2 = sq[:, None] + sq[None, :] - 2.0 * (p @ p.T)  # one matrix product for all pairs
-            np.fill_diagonal(d2, np.inf)
-            k = int(np.argmin(d2))
-            i, j = divmod(k, len(sel))
-            dist = float(np.linalg.norm(p[i] - p[j]))  # exact for the closest pair
-            i, j = int(sel[i]), int(sel[j])
+            self._dense_separation(time, positions, in_air)
+            return
+        if in_air is not None and np.count_nonzero(in_air) < n:
+            both = in_air[a] & in_air[b]
+            a, b = a[both], b[both]
+        if len(a) == 0:
+            return
+        d = np.take(positions, a, axis=0) - np.take(positions, b, axis=0)
+        d2 = np.einsum("ij,ij->i", d, d)
+        k = int(np.argmin(d2))
+        if d2[k] < self.min_separation_m ** 2:
+            self._new_minimum(time, float(np.sqrt(d2[k])), int(a[k]), int(b[k]))
+
+    def _dense_separation(self, time: float, positions: np.ndarray, in_air) -> None:
+        """Every pair by one matrix product (many vehicles, none yet closer than the list)."""
+        sel = np.arange(len(positions)) if in_air is None else np.flatnonzero(in_air)
+        if len(sel) < 2:
+            return
+        p = positions[sel]
+        sq = np.einsum("ij,ij->i", p, p)
+        d2 = sq[:, None] + sq[None, :] - 2.0 * (p @ p.T)
+        np.fill_diagonal(d2, np.inf)
+        i, j = divmod(int(np.argmin(d2)), len(sel))
+        dist = float(np.linalg.norm(p[i] - p[j]))  # exact for the closest pair
         if dist < self.min_separation_m:
-            self.min_separation_m = dist
-            self.min_separation_time = time
-            self.min_separation_pair = (self.names[i], self.names[j])
+            self._new_minimum(time, dist, int(sel[i]), int(sel[j]))
+
+    def _new_minimum(self, time: float, dist: float, i: int, j: int) -> None:
+        self.min_separation_m = dist
+        self.min_separation_time = time
+        self.min_separation_pair = (self.names[i], self.names[j])
 
     def state(self) -> TrueState:
         """The true states after the latest physics step."""
-        if self._state is None:
+        if self._latest is None:
             raise RuntimeError("no physics step recorded yet")
-        return self._state
+        return TrueState(*self._latest)
 
     def history(self) -> TruthHistory:
         """Everything recorded so far, as arrays (empty if history is off)."""
-        if not self._hist:
+        if not self._chunks:
             n = len(self.names)
             z = np.zeros((0, n, 3))
             return TruthHistory(self.names, np.zeros(0), z, np.zeros((0, n, 4)), z.copy(), z.copy())
-        cols = list(zip(*self._hist))
-        return TruthHistory(self.names, np.array(cols[0]), np.stack(cols[1]), np.stack(cols[2]),
-                            np.stack(cols[3]), np.stack(cols[4]))
+        k = self._fill
+        s = np.concatenate(self._chunks[:-1] + [self._chunks[-1][:k]])
+        times = np.concatenate(self._chunk_times[:-1] + [self._chunk_times[-1][:k]])
+        return TruthHistory(self.names, times, s[:, :, 0:3].copy(), s[:, :, 3:7].copy(),
+                            s[:, :, 7:10].copy(), s[:, :, 10:13].copy())
 
     def collisions(self) -> list[ContactEvent]:
         """Contact episodes that count as collisions (see the module docstring)."""

@@ -12,9 +12,11 @@ time with the rotor-speed commands of the vehicles (:meth:`World.step`). Per ste
    the rotors' drag torque about body z, and the linear body-frame drag ``-R D R^T v`` at the
    centre of mass. ``rotor_forces = "wrench"`` (the default) applies these forces as their
    resultant force and torque at the centre of mass (identical rigid-body motion, half the
-   PyBullet calls); ``"per_rotor"`` applies each at its point;
-3. steps PyBullet once (no sub-steps), reads the true states, and updates the contact monitor and
-   the :class:`testbed.truth.Truth`.
+   PyBullet calls); ``"per_rotor"`` applies each at its point. Both are given in body axes
+   (``LINK_FRAME``: PyBullet rotates them to the world);
+3. steps PyBullet once (no sub-steps), reads the true states (one pose and one velocity call
+   per vehicle, into one array), and updates the contact monitor and the
+   :class:`testbed.truth.Truth`.
 
 No PyBullet default is left to bend the physics: linear and angular damping are 0 on every
 vehicle; external forces are re-applied every step (PyBullet clears them after each step); gravity
@@ -56,6 +58,9 @@ from testbed.truth import ContactEvent, Truth
 __all__ = ["RoomConfig", "BarConfig", "VehicleStart", "WorldConfig", "World", "vehicle_urdf"]
 
 log = logging.getLogger(__name__)
+
+_FEW = 8  # up to this many vehicles, rotation matrices come from PyBullet, one call each
+_ORIGIN = (0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -197,16 +202,20 @@ class World:
         self.aero = Aerodynamics(self.model, self.n, config.ground_effect, config.downwash)
         self._rotor_pos = [tuple(r) for r in self.model.rotor_positions.tolist()]
         self._drag = np.asarray(self.model.drag_coefficients_n_s_m, dtype=float)
-        self._spins = np.asarray(self.model.rotor_spins, dtype=float)
+        self._inv_dt = 1.0 / self.dt
+        self._airborne_z = self.model.rest_height_m + 0.05
+        # (11, 6) map of [rotor thrusts (4), squared rotor speeds (4), body velocity (3)] to the
+        # body wrench [Fx, Fy, Fz, Mx, My, Mz]: thrusts give the collective force and the roll
+        # and pitch moments, squared speeds the rotors' drag torque, velocity the linear drag
         alloc = self.model.allocation_matrix
-        self._alloc_torque = alloc[1:3]  # (2, 4) rotor thrusts -> Mx, My
-        self.positions = np.zeros((self.n, 3))
-        self.quaternions = np.zeros((self.n, 4))
-        self.velocities = np.zeros((self.n, 3))
-        self.angular_velocities = np.zeros((self.n, 3))
+        self._yaw_map = -self.model.torque_coefficient * np.asarray(self.model.rotor_spins, dtype=float)
+        self._wrench_map = np.zeros((11, 6))
+        self._wrench_map[0:4, 2] = alloc[0]
+        self._wrench_map[0:4, 3:5] = alloc[1:3].T
+        self._wrench_map[4:8, 5] = self._yaw_map
+        self._wrench_map[8:11, 0:3] = np.diag(-self._drag)
         self.accelerations = np.zeros((self.n, 3))
         self._read_states()
-        self.rotations = quat_to_matrix(self.quaternions)
         room = config.room
         self.truth = Truth(self.names, np.asarray(room.lo_m, float), np.asarray(room.hi_m, float),
                            history_every=config.history_every)
@@ -280,21 +289,37 @@ class World:
 
     # --- stepping ---
     def _read_states(self) -> None:
+        """Read every body's state with one pose and one velocity call each, into one packed
+        (N, 13) array (position, quaternion, velocity, angular velocity) whose column blocks
+        become :attr:`positions`, :attr:`quaternions`, ... (views, replaced every step, never
+        written); for a few vehicles each row also carries PyBullet's rotation matrix."""
         cid = self.client_id
         get_pose = p.getBasePositionAndOrientation
         get_vel = p.getBaseVelocity
-        pos, quat, vel, ang = [], [], [], []
-        for b in self.bodies:
-            x, q = get_pose(b, cid)
-            v, w = get_vel(b, cid)
-            pos.append(x)
-            quat.append(q)
-            vel.append(v)
-            ang.append(w)
-        self.positions = np.array(pos)
-        self.quaternions = np.array(quat)
-        self.velocities = np.array(vel)
-        self.angular_velocities = np.array(ang)
+        flat: list[float] = []
+        put = flat.extend
+        if self.n > _FEW:
+            for b in self.bodies:
+                x, q = get_pose(b, cid)
+                v, w = get_vel(b, cid)
+                put(x), put(q), put(v), put(w)
+            s = np.array(flat).reshape(self.n, 13)
+        else:  # at a few vehicles, PyBullet's matrix read with the state beats numpy
+            to_matrix = p.getMatrixFromQuaternion
+            for b in self.bodies:
+                x, q = get_pose(b, cid)
+                v, w = get_vel(b, cid)
+                put(x), put(q), put(v), put(w), put(to_matrix(q))
+            s = np.array(flat).reshape(self.n, 22)
+        self._packed = s
+        self.positions = s[:, 0:3]
+        self.quaternions = s[:, 3:7]
+        self.velocities = s[:, 7:10]
+        self.angular_velocities = s[:, 10:13]
+        if self.n > _FEW:
+            self.rotations = quat_to_matrix(self.quaternions, normalise=False)
+        else:
+            self.rotations = s[:, 13:22].reshape(self.n, 3, 3)
 
     def step(self, rotor_commands: np.ndarray, powered: np.ndarray | None = None) -> None:
         """Advance one physics step with rotor-speed commands (N, 4) rad/s held over the step.
@@ -306,65 +331,51 @@ class World:
         speeds = self.motors.step(rotor_commands, dt, powered)
         sq = speeds * speeds
         thrusts = self.model.thrust_coefficient * sq  # (N, 4), free air
-        yaw_torque = -(self.model.torque_coefficient * sq) @ self._spins  # (N,)
         R = self.rotations
         factors = self.aero.thrust_factors(self.positions, R, thrusts)
         if factors is not None:
             thrusts *= factors
         self.thrusts = thrusts
-        v = self.velocities
-        v_body = np.einsum("nji,nj->ni", R, v)
-        drag_world = np.einsum("nij,nj->ni", R, -self._drag * v_body)
+        v_body = np.matmul(self.velocities[:, None, :], R)[:, 0, :]  # R^T v
         apply_force = p.applyExternalForce
         apply_torque = p.applyExternalTorque
-        world_frame = p.WORLD_FRAME
-        pos = self.positions.tolist()
+        lf = p.LINK_FRAME  # body axes at the centre of mass: PyBullet rotates in C
         if self.config.rotor_forces == "per_rotor":
-            lf = p.LINK_FRAME
             r0, r1, r2, r3 = self._rotor_pos
-            tq = (R[:, :, 2] * yaw_torque[:, None]).tolist()
-            for b, ti, di, pi, qi in zip(self.bodies, thrusts.tolist(), drag_world.tolist(), pos, tq):
+            drag = (-self._drag * v_body).tolist()
+            yaw = (sq @ self._yaw_map).tolist()
+            for b, ti, di, qi in zip(self.bodies, thrusts.tolist(), drag, yaw):
                 apply_force(b, -1, (0.0, 0.0, ti[0]), r0, lf, cid)
                 apply_force(b, -1, (0.0, 0.0, ti[1]), r1, lf, cid)
                 apply_force(b, -1, (0.0, 0.0, ti[2]), r2, lf, cid)
                 apply_force(b, -1, (0.0, 0.0, ti[3]), r3, lf, cid)
-                apply_force(b, -1, di, pi, world_frame, cid)
-                apply_torque(b, -1, qi, world_frame, cid)
+                apply_force(b, -1, di, _ORIGIN, lf, cid)
+                apply_torque(b, -1, (0.0, 0.0, qi), lf, cid)
         else:
-            total = thrusts.sum(axis=1)
-            force = (R[:, :, 2] * total[:, None] + drag_world).tolist()
-            mxy = thrusts @ self._alloc_torque.T  # (N, 2)
-            torque_body = np.column_stack([mxy, yaw_torque])
-            torque = np.einsum("nij,nj->ni", R, torque_body).tolist()
-            for b, fi, pi, qi in zip(self.bodies, force, pos, torque):
-                apply_force(b, -1, fi, pi, world_frame, cid)
-                apply_torque(b, -1, qi, world_frame, cid)
+            # body wrench [F, M] = [thrusts, squared speeds, body velocity] @ (11, 6) map
+            wrench = np.concatenate((thrusts, sq, v_body), axis=1) @ self._wrench_map
+            for b, wi in zip(self.bodies, wrench.tolist()):
+                apply_force(b, -1, wi[:3], _ORIGIN, lf, cid)
+                apply_torque(b, -1, wi[3:], lf, cid)
         prev_v = self.velocities
         p.stepSimulation(physicsClientId=cid)
         self.steps += 1
         self.time = self.steps * dt
         self._prev_velocities = prev_v
         self._read_states()
-        self.accelerations = (self.velocities - prev_v) / dt
-        self.rotations = self._rotation_matrices()
-        airborne = self.positions[:, 2] > self.model.rest_height_m + 0.05
+        self.accelerations = (self.velocities - prev_v) * self._inv_dt
+        airborne = self.positions[:, 2] > self._airborne_z
         self.truth.record(self.time, self.positions, self.quaternions, self.velocities,
-                          self.angular_velocities, in_air=airborne)
+                          self.angular_velocities, in_air=airborne, packed=self._packed)
         self._contacts_update()
-
-    def _rotation_matrices(self) -> np.ndarray:
-        """Body-to-world rotations (N, 3, 3) of the present quaternions: for a few vehicles one
-        PyBullet call each is cheaper than the vectorised formula's twenty numpy calls."""
-        if self.n > 8:
-            return quat_to_matrix(self.quaternions, normalise=False)
-        to_matrix = p.getMatrixFromQuaternion
-        return np.array([to_matrix(q) for q in self.quaternions.tolist()]).reshape(self.n, 3, 3)
 
     # --- contacts ---
     def _contacts_update(self, initial: bool = False) -> None:
-        cid = self.client_id
+        points = p.getContactPoints(physicsClientId=self.client_id)
+        if not points and not self._active:
+            return  # nothing touches and nothing is left to release (flight)
         touching: dict[tuple[int, int], tuple[float, tuple]] = {}
-        for c in p.getContactPoints(physicsClientId=cid):
+        for c in points:
             if c[8] > 1e-4:  # separation distance: a point of the manifold, not yet touching
                 continue
             a, b = c[1], c[2]
