@@ -29,8 +29,8 @@ machine the two agree). Ratios are medians of the per-run ratios of CPU figures.
 
 Reference, measured on this kind of machine with gym-pybullet-drones (see FIELD-NOTES; not on
 PyPI in a usable form, so not measured here): 7.2 / 0.57 / 0.11 / 0.034 for 1 / 10 / 50 / 200
-drones with 240 Hz control. Figures of this script: README, "Benchmarks" (medians of 3 runs for 1-10
-vehicles, of 2 for 50 and 200).
+drones with 240 Hz control. Figures of this script: README, "Benchmarks" (``--repeats 2``:
+medians of 2 runs at every size).
 
 Run: ``python bench/testbed.py`` (a few minutes on 2 busy cores); ``--sizes 1 4`` for a quick look.
 """
