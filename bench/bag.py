@@ -226,7 +226,7 @@ def run_experiment_cost(name: str, backend: str, tmp: Path) -> RunCost:
                                                  seed=exp.seed, backend=backend, simulated=True,
                                                  clock=be.fleet.clock, clock_step_s=be.fleet.clock.dt,
                                                  handle_signals=False, scene=scene_of(exp)))
-                fleet = rec.watch(be.fleet)
+                fleet = rec.watch(be.fleet, arrivals=be.mocap_arrivals)
             w0, c0 = time.perf_counter(), time.process_time()
             run_experiment(exp, fleet, truth=be.truth, recorder=rec)
             flusher = 0.0

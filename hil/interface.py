@@ -29,6 +29,7 @@ __all__ = [
     "FleetError",
     "FleetProxy",
     "LinkState",
+    "MocapArrivals",
     "PollingClock",
     "PoseSnapshot",
     "SafetyEvent",
@@ -88,6 +89,21 @@ class PoseSnapshot:
     def age(self, now: float) -> np.ndarray:
         """Age of each vehicle's sample at ``now``, s (``inf`` for a vehicle never seen)."""
         return np.where(self.valid, now - self.capture_times, np.inf)
+
+
+@dataclass(frozen=True)
+class MocapArrivals:
+    """Motion-capture samples in the order they reached the ground station: ``vehicle`` (M,)
+    rows of :attr:`Fleet.names`, ``positions`` (M, 3) m and ``quaternions`` (M, 4) xyzw in the
+    world frame, ``capture_times`` and ``arrival_times`` (M,) s on the fleet clock. Not part of
+    :class:`Fleet`: what a backend's tap (``hil.backends.Backend.mocap_arrivals``) hands the
+    bag recorder, every sample since its previous call."""
+
+    vehicle: np.ndarray
+    positions: np.ndarray
+    quaternions: np.ndarray
+    capture_times: np.ndarray
+    arrival_times: np.ndarray
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Callable
 
-from hil.interface import Fleet
+from hil.interface import Fleet, MocapArrivals
 
 if TYPE_CHECKING:
     from hil.run.config import Experiment
@@ -29,6 +29,9 @@ class Backend:
     truth: TruthProbe | None
     pictures: Any | None  # an object with frame(t, exposure) and finish(out) -> dict
     close: Callable[[], None]
+    # Every motion-capture sample that reached the ground since the previous call (None: none),
+    # for the bag; None where the backend has no such tap (the recorder then polls poses()).
+    mocap_arrivals: Callable[[], MocapArrivals | None] | None = None
 
 
 def make_backend(exp: Experiment, backend: str, gui: bool = False) -> Backend:

@@ -16,7 +16,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -31,6 +31,7 @@ from hil.backends.safety import (
 from hil.interface import (
     FleetError,
     LinkState,
+    MocapArrivals,
     PoseSnapshot,
     SafetyEvent,
     SetpointBatch,
@@ -375,4 +376,18 @@ def make_sim(exp: Experiment, gui: bool = False):
     solver_faults = SolverFaults(exp.faults.solver, exp.planner.solver, clock=lambda: lab.time,
                                  rng=np.random.default_rng([exp.seed, 0x5F417])).install()
     return Backend(fleet=fleet, truth=SimTruth(lab.truth), pictures=pictures,
-                   close=solver_faults.uninstall)
+                   close=solver_faults.uninstall, mocap_arrivals=_arrivals_tap(lab))
+
+
+def _arrivals_tap(lab: Lab) -> Callable[[], MocapArrivals | None]:
+    """The lab's ground-station arrivals, for the bag: every VICON sample delivered since the
+    previous call (the lab keeps them from the first call on), or None."""
+    def arrivals() -> MocapArrivals | None:
+        if not lab.keep_vicon_samples:
+            lab.keep_vicon_samples = True
+        s = lab.vicon_samples()
+        if not len(s):
+            return None
+        return MocapArrivals(s.vehicle, s.positions, s.quaternions, s.capture_times, s.arrival_times)
+
+    return arrivals

@@ -33,7 +33,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-from hil.interface import Clock, Fleet, PoseSnapshot, SafetyEvent, SetpointBatch, VehicleStatus
+from hil.interface import Clock, Fleet, MocapArrivals, PoseSnapshot, SafetyEvent, SetpointBatch, VehicleStatus
 from hil.record.contents import BagError, Contact, InfeasibleEvent, MocapSamples, SignalExit
 from hil.record.encode import to_body
 from hil.record import metadata
@@ -49,6 +49,7 @@ log = logging.getLogger(__name__)
 
 _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 _WALL_POLL_S = 0.005  # motion capture polled on a wall clock (s)
+_TAP_POLL_S = 0.02  # a backend's arrivals tap drained every 20 ms of the clock's sleeps (s)
 _OPEN: "set[BagRecorder]" = set()  # kept alive until closed, so the exit hook closes them
 
 
@@ -193,6 +194,18 @@ class BagRecorder:
         self._mocap_sel.written(new, tf)
         return len(new)
 
+    def record_arrivals(self, arrivals: MocapArrivals) -> int:
+        """Record the samples a backend's tap saw arrive (:class:`hil.interface.MocapArrivals`,
+        rows of the recorder's ``names``) on their ``/vicon/`` topics, at their arrival times;
+        ``/tf`` gets them when the run reads them (``record_mocap`` of its snapshot). Returns
+        how many were recorded."""
+        new = self._mocap_sel.arrivals(arrivals)
+        if new is None:
+            return 0
+        self._do(self._enc.vicon, new)
+        self._mocap_sel.written(new, ())
+        return len(new)
+
     def _mocap(self, new: list[tuple], tf: list[tuple], now: int) -> None:
         self._enc.vicon(new)
         self._enc.tf(tf, now)
@@ -321,20 +334,24 @@ class BagRecorder:
 
         self._do(write)
 
-    def watch(self, fleet: Fleet, mocap_poll_s: float | None = None) -> Fleet:
+    def watch(self, fleet: Fleet, mocap_poll_s: float | None = None,
+              arrivals: Callable[[], MocapArrivals | None] | None = None) -> Fleet:
         """``fleet`` with what it reports recorded (:class:`hil.record.watch.WatchedFleet`): its
         ``status()`` answers, the origin of its events, every motion-capture sample it makes
-        available (polled every ``mocap_poll_s`` of its clock's sleeps, default the lockstep
-        clock's step, or 5 ms on a wall clock: half a frame at 100 Hz), and its poses' times on
-        the bag's ns grid."""
+        available, and its poses' times on the bag's ns grid. Motion capture: with the
+        backend's ``arrivals`` tap (:attr:`hil.backends.Backend.mocap_arrivals`), every sample it
+        hands out, drained every ``mocap_poll_s`` of the clock's sleeps (default 20 ms) and before
+        every ``poses()``; without one, ``poses()`` polled every ``mocap_poll_s`` (default the
+        lockstep clock's step, or 5 ms on a wall clock: half a frame at 100 Hz)."""
         from hil.record.watch import WatchedFleet
 
         if mocap_poll_s is None:
-            mocap_poll_s = float(getattr(fleet.clock, "dt", 0.0) or 0.0) or _WALL_POLL_S
+            mocap_poll_s = (_TAP_POLL_S if arrivals is not None else
+                            float(getattr(fleet.clock, "dt", 0.0) or 0.0) or _WALL_POLL_S)
         if not (mocap_poll_s >= 0 and math.isfinite(mocap_poll_s)):
             raise BagError(f"{self._path}: mocap_poll_s must be >= 0 s, got {mocap_poll_s}")
         self._watching = True
-        return WatchedFleet(fleet, self, mocap_poll_s)
+        return WatchedFleet(fleet, self, mocap_poll_s, arrivals)
 
     def note_fleet_events(self, events: Sequence[SafetyEvent]) -> None:
         """The events the watched fleet's ``events()`` just returned (recorded with source "fleet")."""

@@ -13,7 +13,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from hil.interface import PoseSnapshot
+from hil.interface import MocapArrivals, PoseSnapshot
 from hil.record.contents import BagError, MocapSamples
 
 __all__ = ["MocapSelection", "as_array", "as_rows", "on_ns_grid"]
@@ -92,6 +92,26 @@ class MocapSelection:
             if force or (seen and ns > last_tf[j]):
                 tf.append((j, ns, pos[i], quat[i]))
         return (new, tf) if (new or tf) else None
+
+    def arrivals(self, a: MocapArrivals) -> list[tuple] | None:
+        """The rows of ``a`` (vehicle rows of this bag's names) to write on ``/vicon/``, as
+        :meth:`select` gives them: each sample captured after the newest one of its vehicle
+        already written (one captured earlier but arriving later is what the ground station's
+        latest-pose view drops too, so a replay sees the same); None when nothing is new."""
+        caps = a.capture_times.tolist()
+        arrs = a.arrival_times.tolist()
+        pos, quat = a.positions.tolist(), a.quaternions.tolist()
+        origin, isfinite, last = self.origin, math.isfinite, dict(enumerate(self.vicon_ns))
+        new = []
+        for i, j in enumerate(a.vehicle.tolist()):
+            c, arr = caps[i], arrs[i]
+            if not (isfinite(c) and isfinite(arr)):
+                raise BagError(f"{self.where}: motion-capture times must be finite, got {c}, {arr}")
+            ns = origin + round(c * 1e9)
+            if ns > last[j]:
+                last[j] = ns
+                new.append((j, ns, origin + round(arr * 1e9), pos[i], quat[i]))
+        return new or None
 
     def written(self, new: Sequence[tuple], tf: Sequence[tuple]) -> None:
         """Remember what :meth:`select` returned as written."""

@@ -88,7 +88,8 @@ def execute(exp: Experiment, backend: str, out: Path, realtime: bool = False, gu
                     handle_signals=False, scene=scene_of(exp),
                 )
             hook = be.pictures.frame if be.pictures is not None else None
-            flown = recorder.watch(fleet) if recorder is not None else fleet  # statuses into the bag
+            flown = (recorder.watch(fleet, arrivals=be.mocap_arrivals) if recorder is not None
+                     else fleet)  # statuses and every motion-capture arrival into the bag
             result = run_experiment(exp, flown, truth=be.truth, recorder=recorder,
                                     frame_hook=hook, progress=progress,
                                     stop=lambda: emergency.stop_requested, emergency=emergency,
