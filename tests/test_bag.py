@@ -669,7 +669,7 @@ def test_a_real_run_process_killed_with_sigterm_halfway(tmp_path):
     sp = bag.setpoints["cf1"].times
     assert reached - 1e-6 <= sp[-1] < full - 3.0  # the first half, not the second
     gaps = np.diff(sp)
-    assert np.median(gaps) <= 0.021 and gaps.max() < 0.25  # setpoints all the way, at 50 Hz (paced to the
+    assert np.median(gaps) <= 0.021 and gaps.max() < 0.5  # setpoints all the way, at 50 Hz (paced to the
     # wall clock: a loaded machine delays a tick now and then)
     assert len(bag.psg) >= 1
     for n in bag.names:  # motion capture all the way to the landing

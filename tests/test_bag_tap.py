@@ -55,4 +55,4 @@ def test_the_tap_records_what_polling_recorded_without_polling(tmp_path):
         np.testing.assert_array_equal(tapped.truth[n].positions, polled.truth[n].positions)
     # every sample once: the tap handed out as many as the bag holds (some before the first read)
     assert sum(drains) >= sum(len(tapped.mocap[n].capture_times) for n in tapped.names)
-    assert len(drains) < steps / 2  # drained every 20 ms and at the run's reads, not every 240 Hz step
+    assert len(drains) < steps / 2  # drained every 0.1 s and at the run's reads, not every 240 Hz step

@@ -49,7 +49,7 @@ log = logging.getLogger(__name__)
 
 _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 _WALL_POLL_S = 0.005  # motion capture polled on a wall clock (s)
-_TAP_POLL_S = 0.02  # a backend's arrivals tap drained every 20 ms of the clock's sleeps (s)
+_TAP_POLL_S = 0.1  # a backend's arrivals tap drained every 0.1 s of the clock's sleeps (s)
 _OPEN: "set[BagRecorder]" = set()  # kept alive until closed, so the exit hook closes them
 
 
@@ -340,7 +340,7 @@ class BagRecorder:
         ``status()`` answers, the origin of its events, every motion-capture sample it makes
         available, and its poses' times on the bag's ns grid. Motion capture: with the
         backend's ``arrivals`` tap (:attr:`hil.backends.Backend.mocap_arrivals`), every sample it
-        hands out, drained every ``mocap_poll_s`` of the clock's sleeps (default 20 ms) and before
+        hands out, drained every ``mocap_poll_s`` of the clock's sleeps (default 0.1 s) and before
         every ``poses()``; without one, ``poses()`` polled every ``mocap_poll_s`` (default the
         lockstep clock's step, or 5 ms on a wall clock: half a frame at 100 Hz)."""
         from hil.record.watch import WatchedFleet
