@@ -4,7 +4,8 @@ received, without polling the fleet, and exactly what the polling recorder wrote
 Experiment A flown twice on the PyBullet lab (deterministic: the same seed, the same physics), one
 bag recorded through the backend's ``mocap_arrivals`` tap and one by polling ``poses()`` at every
 physics step (the recorder without a tap): their ``/vicon/`` contents (and truth) are equal to
-the last bit, and the tap was drained far less often than the physics stepped.
+the last bit, and the tap was drained far less often than the physics stepped. The truth goes on
+``/truth/<name>/odom`` as Odometry with the lab's true velocities.
 """
 
 from __future__ import annotations
@@ -53,6 +54,11 @@ def test_the_tap_records_what_polling_recorded_without_polling(tmp_path):
         for f in ("capture_times", "arrival_times", "positions", "quaternions"):
             np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f"{n} {f}")
         np.testing.assert_array_equal(tapped.truth[n].positions, polled.truth[n].positions)
+        tr = tapped.truth[n]  # truth as Odometry with the lab's true twists
+        assert np.isfinite(tr.velocities).all() and np.isfinite(tr.angular_velocities).all()
+        speed = np.linalg.norm(np.diff(tr.positions, axis=0), axis=1) / np.diff(tr.times)
+        assert abs(np.median(np.linalg.norm(tr.velocities[1:], axis=1)) - np.median(speed)) < 0.02
+        assert np.linalg.norm(tr.velocities, axis=1).max() > 0.3  # it flew
     # every sample once: the tap handed out as many as the bag holds (some before the first read)
     assert sum(drains) >= sum(len(tapped.mocap[n].capture_times) for n in tapped.names)
     assert len(drains) < steps / 2  # drained every 0.1 s and at the run's reads, not every 240 Hz step

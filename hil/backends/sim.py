@@ -311,6 +311,14 @@ class SimTruth:
     def quaternions(self) -> np.ndarray:
         return np.asarray(self._truth.state().quaternions, dtype=float)
 
+    def velocities(self) -> np.ndarray:
+        """True velocities (N, 3), m/s, world frame."""
+        return np.asarray(self._truth.state().velocities, dtype=float)
+
+    def angular_velocities(self) -> np.ndarray:
+        """True angular velocities (N, 3), rad/s, world frame."""
+        return np.asarray(self._truth.state().angular_velocities, dtype=float)
+
     def contacts(self) -> list[dict]:
         return [{"time": round(c.start_time, 4), "bodies": [c.body_a, c.body_b], "kind": c.kind,
                  "impact_speed_m_s": round(c.impact_speed_m_s, 4)}

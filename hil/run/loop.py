@@ -32,7 +32,7 @@ from hil.run.feasibility import not_airborne
 from hil.record.bag import NORMAL_EVENT_KINDS, BagRecorder, InfeasibleEvent
 from hil.interface import Fleet, FleetError, SafetyEvent, SetpointBatch, WallClock
 from hil.run.mocap_state import MocapState
-from hil.run.outcome import RunResult, RunStopped, TruthProbe
+from hil.run.outcome import RunResult, RunStopped, TruthProbe, twists
 from hil.run.monitors import EmergencyStop, MonitorVerdict, SafetyMonitor
 from hil.run.pacing import PacedClock, while_streaming
 from hil.run.certified import descent
@@ -181,7 +181,7 @@ class _Run:
             observed = np.asarray(self.truth.positions(), dtype=float)
             if self.rec is not None:
                 self.rec.record_truth(t, self.names, observed,
-                                      np.asarray(self.truth.quaternions(), dtype=float))
+                                      np.asarray(self.truth.quaternions(), dtype=float), *twists(self.truth))
         self.log.tick(t, batch.positions, observed, self.active)
 
     def _stream_once(self) -> None:

@@ -9,7 +9,7 @@ import numpy as np
 
 from hil.record.runlog import RunLog
 
-__all__ = ["RunResult", "RunStopped", "TruthProbe"]
+__all__ = ["RunResult", "RunStopped", "TruthProbe", "twists"]
 
 
 class RunStopped(Exception):
@@ -30,6 +30,17 @@ class TruthProbe(Protocol):
     def contacts(self) -> list[dict]:
         """Physics contacts so far: dicts with ``time`` s and ``bodies`` (two names)."""
         ...
+
+
+def twists(truth: TruthProbe) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The true velocities (N, 3) m/s and angular velocities (N, 3) rad/s, world frame, of a
+    truth that knows them (its optional ``velocities()`` / ``angular_velocities()``), else None:
+    what the bag's truth Odometry carries."""
+    out = []
+    for name in ("velocities", "angular_velocities"):
+        get = getattr(truth, name, None)
+        out.append(None if get is None else np.asarray(get(), dtype=float))
+    return out[0], out[1]
 
 
 @dataclass
