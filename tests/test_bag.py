@@ -674,7 +674,7 @@ def test_a_real_run_process_killed_with_sigterm_halfway(tmp_path):
     assert len(bag.psg) >= 1
     for n in bag.names:  # motion capture all the way to the landing
         m = bag.mocap[n]
-        assert m.arrival_times[-1] > sp[-1] and np.diff(m.arrival_times).max() < 0.2
+        assert m.arrival_times[-1] > sp[-1] and np.diff(m.arrival_times).max() < 0.5  # (paced: see above)
         assert m.positions[-1, 2] < 0.1  # landed
     report = json.loads((out / "report.json").read_text())
     assert report["ended_by"] == "interrupted"
