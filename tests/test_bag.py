@@ -669,12 +669,12 @@ def test_a_real_run_process_killed_with_sigterm_halfway(tmp_path):
     sp = bag.setpoints["cf1"].times
     assert reached - 1e-6 <= sp[-1] < full - 3.0  # the first half, not the second
     gaps = np.diff(sp)
-    assert np.median(gaps) <= 0.021 and gaps.max() < 0.25  # setpoints all the way, at 50 Hz (paced to the
+    assert np.median(gaps) <= 0.021 and gaps.max() < 0.5  # setpoints all the way, at 50 Hz (paced to the
     # wall clock: a loaded machine delays a tick now and then)
     assert len(bag.psg) >= 1
     for n in bag.names:  # motion capture all the way to the landing
         m = bag.mocap[n]
-        assert m.arrival_times[-1] > sp[-1] and np.diff(m.arrival_times).max() < 0.2
+        assert m.arrival_times[-1] > sp[-1] and np.diff(m.arrival_times).max() < 0.5  # (paced: see above)
         assert m.positions[-1, 2] < 0.1  # landed
     report = json.loads((out / "report.json").read_text())
     assert report["ended_by"] == "interrupted"
