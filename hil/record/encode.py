@@ -17,6 +17,8 @@ import math
 from typing import Any, Callable, Sequence
 
 import numpy as np
+
+from drones.rotations import quat_to_matrix
 from rosbags.typesys.store import Typestore
 
 from hil.record import messages as M
@@ -31,13 +33,13 @@ MAX_LAYOUTS = 256  # layouts of sets of frames or vehicles kept (each seen twice
 
 
 def to_body(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """World vectors ``v`` (N, 3) in the body frames of unit quaternions ``q`` (N, 4) xyzw
-    (R(q)^T v, vectorised; NaN where either is not finite or a quaternion is zero)."""
-    u, w = -q[:, 0:3], q[:, 3:4]  # the conjugate rotates world -> body
-    t = 2.0 * np.cross(u, v)
-    out = v + w * t + np.cross(u, t)
+    """World vectors ``v`` (N, 3), or (N, 3, K) for K vectors per row, in the body frames of the
+    quaternions ``q`` (N, 4) xyzw: ``R(q)^T v``, NaN where ``q`` is zero or not finite."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = quat_to_matrix(q)
+    out = np.matmul(np.swapaxes(r, 1, 2), v if v.ndim == 3 else v[:, :, None])
     out[~(np.einsum("ij,ij->i", q, q) > 0)] = np.nan
-    return out
+    return out if v.ndim == 3 else out[:, :, 0]
 
 
 def _tf_paths(at: str = "") -> list[tuple[str, str]]:

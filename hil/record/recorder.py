@@ -309,8 +309,12 @@ class BagRecorder:
         q = np.full((n, 4), math.nan) if quaternions is None else as_array(quaternions, n, 4)
         v = w = None  # the Odometry's twist is in the body frame
         if velocities is not None or angular_velocities is not None:
-            v, w = ([[math.nan] * 3] * n if a is None else to_body(q, as_array(a, n, 3)).tolist()
-                    for a in (velocities, angular_velocities))
+            vw = np.full((n, 3, 2), math.nan)
+            for k, a in enumerate((velocities, angular_velocities)):
+                if a is not None:
+                    vw[:, :, k] = as_array(a, n, 3)
+            vw = to_body(q, vw)
+            v, w = vw[:, :, 0].tolist(), vw[:, :, 1].tolist()
         cs = self._contacts(contacts)
         ns = self._ns(time_s)
 
