@@ -179,8 +179,8 @@ def solve_qp(prob: AgentProblem, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
         mid = np.clip((lo + hi) / 2.0, prob.room_lo[-3:], prob.room_hi[-3:])
         end_lo, end_hi = np.where(bad, mid, end_lo), np.where(bad, mid, end_hi)
     h_end = np.concatenate([end_hi - base[-3:], base[-3:] - end_lo])
-    h_bank = np.concatenate([prob.room_hi - base, base - prob.room_lo, prob.h_acc,
-                             (prob.h_vel.reshape(t_count - 1, -1) - prob.nrm @ v0).reshape(-1)])
+    h_vel = prob.h_vel.reshape(t_count - 1, prob.nrm.shape[0]) - prob.nrm @ v0  # none for T = 1
+    h_bank = np.concatenate([prob.room_hi - base, base - prob.room_lo, prob.h_acc, h_vel.reshape(-1)])
     on = np.zeros(prob.bank.shape[0], bool) if rows is None else rows.copy()
     sel, w, w_t, rhs_all = None, np.zeros(0), np.zeros(0), np.zeros(0)
     need = np.zeros(0, bool)

@@ -421,3 +421,15 @@ def test_downwash_ellipsoid_keeps_a_vehicle_out_of_the_wake_of_one_above():
     _, p, _, _ = _sampled(ell.trajectories, 7.0)
     assert scaled_separation(p[:, 0] - p[:, 1], 0.35, 0.8).min() >= 0.35
     assert np.linalg.norm(p[-1] - goals, axis=1).max() <= 0.05
+
+
+def test_a_one_step_horizon_is_planned_not_a_crash():
+    """A re-plan near the end of a real-time run can have one step left (T = 1): no velocity rows
+    between the knots. The QP is still built and solved (at rest at the end: nobody moves)."""
+    s = ScpSettings(umax=2.0, vmax=4.0, rcol=0.25, dt=0.5, steps=1,
+                    room_lo=(-3.0, -3.0, 0.0), room_hi=(3.0, 3.0, 3.0))
+    starts = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0]])
+    res = plan(starts, np.array([[0.2, 0.0, 1.0], [0.8, 0.0, 1.0]]), None, s)
+    assert res.converged and len(res.trajectories) == 2
+    for tr, p in zip(res.trajectories, starts):
+        np.testing.assert_allclose(tr.positions[-1], p, atol=1e-9)  # rest at the end, one step
