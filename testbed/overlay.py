@@ -13,7 +13,9 @@ drawing costs a few milliseconds, so the video shows every frame at flight speed
   drawn first;
 - :meth:`Overlay.draw_targets`, :meth:`Overlay.draw_trails`, :func:`caption`.
 
-Images are (H, W, 3) uint8 RGB, drawn in place.
+Images are (H, W, 3) uint8 RGB, drawn in place. What moves (trails, vehicles, captions) returns the
+pixel rectangles it touched (:data:`Rect`: column and row ranges, end excluded, clipped to the
+image), so a video can restore and re-encode only those (:mod:`testbed.pictures`).
 """
 
 from __future__ import annotations
@@ -26,7 +28,9 @@ import numpy as np
 
 from testbed.camera import Camera
 
-__all__ = ["SceneMarkers", "Overlay", "caption", "VEHICLE_COLOURS"]
+__all__ = ["SceneMarkers", "Overlay", "caption", "VEHICLE_COLOURS", "Rect"]
+
+Rect = tuple[int, int, int, int]  # x0, y0, x1, y1 pixels: columns x0..x1-1, rows y0..y1-1
 
 # Vehicle colours (RGB): distinct, none red, brown, grey or teal (the room's markings use those).
 VEHICLE_COLOURS = np.array([
@@ -59,8 +63,25 @@ def _pt(px: np.ndarray) -> np.ndarray:
     return np.round(px * _ONE).astype(np.int32)
 
 
-def caption(image: np.ndarray, lines: Sequence[str], corner: str = "top-left") -> None:
-    """White text on a dark box in a corner of ``image``, one entry of ``lines`` per line."""
+def _rect(points: np.ndarray, margin: float, shape: tuple[int, ...]) -> Rect | None:
+    """The pixels within ``margin`` of fixed-point points (..., 2) (``_SHIFT`` bits), clipped to an
+    image of ``shape``; None when there are no points or none of the rectangle is in the image."""
+    pts = np.asarray(points).reshape(-1, 2)
+    if not len(pts):
+        return None
+    lo, hi = pts.min(axis=0) / _ONE - margin, pts.max(axis=0) / _ONE + margin
+    x0, y0 = max(0, int(np.floor(lo[0]))), max(0, int(np.floor(lo[1])))
+    x1, y1 = min(shape[1], int(np.ceil(hi[0])) + 1), min(shape[0], int(np.ceil(hi[1])) + 1)
+    return (x0, y0, x1, y1) if x1 > x0 and y1 > y0 else None
+
+
+def _stack(points: list[np.ndarray]) -> np.ndarray:
+    return np.concatenate([np.asarray(q).reshape(-1, 2) for q in points])
+
+
+def caption(image: np.ndarray, lines: Sequence[str], corner: str = "top-left") -> Rect:
+    """White text on a dark box in a corner of ``image``, one entry of ``lines`` per line; the
+    box's rectangle."""
     h, w = image.shape[:2]
     scale = max(0.45, h / 1100.0)
     thick = 1 if scale < 0.8 else 2
@@ -72,11 +93,12 @@ def caption(image: np.ndarray, lines: Sequence[str], corner: str = "top-left") -
     y0 = 8 if corner.startswith("top") else h - box_h - 8
     x0, y0 = max(0, x0), max(0, y0)
     roi = image[y0:y0 + box_h, x0:x0 + box_w]
-    roi[:] = (roi * 0.35).astype(np.uint8)
+    roi[:] = cv2.convertScaleAbs(roi, alpha=0.35)
     for k, text in enumerate(lines):
         y = y0 + 4 + line_h * (k + 1) - 6
         cv2.putText(image, text, (x0 + 8, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255),
                     thick, cv2.LINE_AA)
+    return x0, y0, min(w, x0 + box_w), min(h, y0 + box_h)
 
 
 class Overlay:
@@ -238,8 +260,11 @@ class Overlay:
             self._segments(img, tgt + np.array([[-d, 0, 0], [0, -d, 0]]),
                            tgt + np.array([[d, 0, 0], [0, d, 0]]), col, self.thick + 1)
 
-    def draw_trails(self, img: np.ndarray, trails: Sequence[np.ndarray], thick: int | None = None) -> None:
-        """Vehicle ``i``'s recent path ``trails[i]`` (K, 3) m as a line in its colour."""
+    def draw_trails(self, img: np.ndarray, trails: Sequence[np.ndarray],
+                    thick: int | None = None) -> list[Rect]:
+        """Vehicle ``i``'s recent path ``trails[i]`` (K, 3) m as a line in its colour; the
+        rectangles drawn in."""
+        rects = []
         for i, tr in enumerate(trails):
             tr = np.asarray(tr, float).reshape(-1, 3)
             if len(tr) < 2:
@@ -249,6 +274,8 @@ class Overlay:
             if len(pts) >= 2:
                 col = tuple(int(c) for c in self.colours[i % len(self.colours)])
                 cv2.polylines(img, [pts], False, col, thick or self.thick, cv2.LINE_AA, _SHIFT)
+                rects.append(_rect(pts, (thick or self.thick) + 2, img.shape))
+        return [r for r in rects if r is not None]
 
     def _body_shape(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """A vehicle in its body frame (m): the rotor hubs (4, 3), a propeller disc about its hub
@@ -262,16 +289,16 @@ class Overlay:
         return self._shape
 
     def draw_vehicles(self, img: np.ndarray, positions: np.ndarray, quaternions: np.ndarray,
-                      labels: bool = True, only: np.ndarray | None = None) -> None:
+                      labels: bool = True, only: np.ndarray | None = None) -> list[Rect]:
         """The vehicles at ``positions`` (N, 3) m with attitudes ``quaternions`` (N, 4) xyzw,
-        body to world; ``only`` (N,) bool limits it to some of them."""
+        body to world; ``only`` (N,) bool limits it to some of them. The rectangles drawn in."""
         pos = np.asarray(positions, float).reshape(-1, 3)
         quat = np.asarray(quaternions, float).reshape(-1, 4)
         keep = np.all(np.isfinite(pos), axis=1) & (only if only is not None else True)
         eye = self.camera.config.eye
         order = [i for i in np.argsort(-np.linalg.norm(pos - eye, axis=1)) if keep[i]]
         if not order:
-            return
+            return []
         rot = _rotations(quat[order])  # (K, 3, 3)
         rotors, disc, rim = self._body_shape()
         centres = pos[order]
@@ -293,7 +320,11 @@ class Overlay:
         discs_ok, shadow_ok = f_d.all(axis=2), f_s.all(axis=1)
         drop_ok = f_c & f_g
         dark = (35, 35, 40)
+        margin = self.thick + 4
+        rects = []
         for k, i in enumerate(order):
+            drawn = [s_px[k]] if shadow_ok[k] else []
+            drawn += [g_px[k][None], c_px[k][None]] if drop_ok[k] else []
             col = tuple(int(c) for c in self.colours[i % len(self.colours)])
             if shadow_ok[k]:
                 cv2.fillPoly(img, [s_px[k]], (95, 95, 95), cv2.LINE_8, _SHIFT)
@@ -301,6 +332,7 @@ class Overlay:
                 cv2.polylines(img, [np.stack([g_px[k], c_px[k]])], False, (110, 110, 110), 1,
                               cv2.LINE_8, _SHIFT)
             if not f_c[k]:
+                rects.append(_rect(_stack(drawn), margin, img.shape) if drawn else None)
                 continue
             arms = [arm_px[k, r] for r in range(4) if arms_ok[k, r]]
             cv2.polylines(img, arms, False, dark, self.thick + 1, cv2.LINE_AA, _SHIFT)
@@ -309,9 +341,16 @@ class Overlay:
             cv2.polylines(img, polys, True, dark, 1, cv2.LINE_AA, _SHIFT)
             c = (int(px_c[k, 0]), int(px_c[k, 1]))
             cv2.circle(img, c, self.thick + 2, dark, -1, cv2.LINE_AA)
+            drawn += arms + polys + [c_px[k][None]]
             if labels and len(self.names) <= 12:
-                cv2.putText(img, self.names[i], (c[0] + 10, c[1] - 12), cv2.FONT_HERSHEY_SIMPLEX,
+                org = (c[0] + 10, c[1] - 12)
+                cv2.putText(img, self.names[i], org, cv2.FONT_HERSHEY_SIMPLEX,
                             self.font * 1.2, col, self.thick, cv2.LINE_AA)
+                (tw, th), base = cv2.getTextSize(self.names[i], cv2.FONT_HERSHEY_SIMPLEX,
+                                                 self.font * 1.2, self.thick)
+                drawn.append(np.array([[org[0], org[1] - th], [org[0] + tw, org[1] + base]]) * _ONE)
+            rects.append(_rect(_stack(drawn), margin, img.shape))
+        return [r for r in rects if r is not None]
 
 
 def _rotations(q: np.ndarray) -> np.ndarray:

@@ -36,7 +36,7 @@ import numpy as np
 import pybullet as p
 
 from testbed.camera import Camera
-from testbed.overlay import Overlay, caption
+from testbed.overlay import Overlay, Rect, caption
 from testbed.timelapse import VideoWriter, write_png
 
 __all__ = ["RunPictures"]
@@ -46,6 +46,55 @@ log = logging.getLogger(__name__)
 # x264 at a constant quantizer: 20 % less encoder CPU than crf 26 at 1280 x 720 (no rate-control
 # analysis), and a PSNR of 45 dB or more on every frame of C's room (crf 26: 43.6 dB at worst)
 _VIDEO_QP = 22
+_VIDEO_THREADS = 1  # one x264 thread: ~15 % less encoder CPU than its default 3 on two cores
+
+
+class _Canvas:
+    """The video's frame kept from one frame to the next, in RGB and in I420 (what the encoder
+    takes), over ``background``: only the rectangles drawn in are restored and converted again
+    (the room is most of every frame and never changes). Even sizes only (I420's 2 x 2 chroma)."""
+
+    def __init__(self, background: np.ndarray) -> None:
+        self.background = background
+        self.rgb = background.copy()
+        self.yuv = cv2.cvtColor(self.rgb, cv2.COLOR_RGB2YUV_I420)  # (3H/2, W)
+        h, w = background.shape[:2]
+        flat = self.yuv.reshape(-1)
+        n = h * w
+        self._planes = (flat[:n].reshape(h, w), flat[n:n + n // 4].reshape(h // 2, w // 2),
+                        flat[n + n // 4:].reshape(h // 2, w // 2))
+        self._dirty: list[Rect] = []
+
+    def _many(self, rects: list[Rect]) -> bool:
+        """Whole-image copies are cheaper than many small ones (a swarm's vehicles)."""
+        h, w = self.background.shape[:2]
+        return len(rects) > 64 or sum((x1 - x0) * (y1 - y0) for x0, y0, x1, y1 in rects) > h * w / 3
+
+    def restore(self) -> None:
+        """The room back wherever the last frame drew."""
+        if self._many(self._dirty):
+            np.copyto(self.rgb, self.background)
+            return
+        for x0, y0, x1, y1 in self._dirty:
+            self.rgb[y0:y1, x0:x1] = self.background[y0:y1, x0:x1]
+
+    def commit(self, rects: list[Rect]) -> np.ndarray:
+        """The I420 frame after drawing in ``rects``: those and the last frame's converted."""
+        both = self._dirty + rects
+        self._dirty = rects
+        if self._many(both):
+            cv2.cvtColor(self.rgb, cv2.COLOR_RGB2YUV_I420, dst=self.yuv)
+            return self.yuv
+        h, w = self.rgb.shape[:2]
+        y_plane, u_plane, v_plane = self._planes
+        for x0, y0, x1, y1 in both:  # widened to even pixels: each 2 x 2 block converts alone
+            x0, y0, x1, y1 = x0 & ~1, y0 & ~1, min(w, x1 + (x1 & 1)), min(h, y1 + (y1 & 1))
+            part = cv2.cvtColor(self.rgb[y0:y1, x0:x1], cv2.COLOR_RGB2YUV_I420).reshape(-1)
+            n, rh, rw = (y1 - y0) * (x1 - x0), (y1 - y0) // 2, (x1 - x0) // 2
+            y_plane[y0:y1, x0:x1] = part[:n].reshape(y1 - y0, x1 - x0)
+            u_plane[y0 // 2:y1 // 2, x0 // 2:x1 // 2] = part[n:n + n // 4].reshape(rh, rw)
+            v_plane[y0 // 2:y1 // 2, x0 // 2:x1 // 2] = part[n + n // 4:].reshape(rh, rw)
+        return self.yuv
 
 
 class _Segment:
@@ -94,18 +143,21 @@ class RunPictures:
         self.do_timelapse = timelapse
         self.do_video = video
         self.trail_s = float(trail_s)
-        self._trail_step = 0.5 / camera.config.rate_hz if camera.config.rate_hz > 0 else 0.05
+        # poses sampled for the trails and the time-lapse paths: 20 Hz, or twice the frame rate
+        self._trail_step = min(0.05, 0.5 / camera.config.rate_hz) if camera.config.rate_hz > 0 else 0.05
         self.fade = float(fade)
         self.targets = None if targets is None else np.asarray(targets, float).reshape(-1, 3)
         self.iteration: int | None = None
         self.iterations: int | None = None
         self.busy_s = 0.0  # wall time spent on pictures in the calling thread (drawing, rendering)
         self.busy_cpu_s = 0.0  # and its CPU time (the encoder's thread and process not included)
+        self._feed_cpu_s = 0.0  # CPU of the thread feeding the encoder (VideoWriter.feed_cpu_s)
         self.frames_drawn = 0
         self.failed = False
         self._marked = False  # a segment was marked: images of marked segments only
         self._base: np.ndarray | None = None  # the rendered room, vehicles painted out
         self._background: np.ndarray | None = None
+        self._canvas: _Canvas | None = None
         self._pi: np.ndarray | None = None
         self._recent: list[tuple[float, np.ndarray]] = []  # (t, positions) within trail_s
         self._segment = _Segment()
@@ -145,14 +197,18 @@ class RunPictures:
         if pi is not None and (self._pi is None or not np.array_equal(pi, self._pi)):
             self._pi = np.asarray(pi, float)
             self._background = None
+        sample = not self._recent or t - self._recent[-1][0] >= self._trail_step - 1e-9
+        video = self.do_video and self.camera.take_due(t)
+        if not (sample or video or mark):
+            return  # most control ticks: the poses are not read
         pos, quat = self._poses()
-        if not self._recent or t - self._recent[-1][0] >= self._trail_step:
+        if sample:
             self._recent.append((t, pos))
         while self._recent and self._recent[0][0] < t - self.trail_s:
             self._recent.pop(0)
-        if self.do_timelapse:
+        if self.do_timelapse and (sample or mark):  # a segment ends where it was marked
             self._segment.add(t, pos, quat)
-        if self.do_video and self.camera.take_due(t):
+        if video:
             self._write_video_frame(t, pos, quat)
         if mark and self.do_timelapse:
             self._marked = True
@@ -192,19 +248,34 @@ class RunPictures:
     def draw(self, t: float, pos: np.ndarray, quat: np.ndarray) -> np.ndarray:
         """One video frame at ``t`` s with the vehicles at ``pos`` (N, 3), ``quat`` (N, 4)."""
         img = self.background().copy()
-        recent = np.stack([q for _, q in self._recent] + [pos])
-        self.overlay.draw_trails(img, [recent[:, i] for i in range(recent.shape[1])])
-        self.overlay.draw_vehicles(img, pos, quat)
-        caption(img, self._caption(t))
+        self._paint(img, t, pos, quat)
         return img
+
+    def _paint(self, img: np.ndarray, t: float, pos: np.ndarray, quat: np.ndarray) -> list[Rect]:
+        """What moves, drawn over the room in ``img``: trails, vehicles, caption; where."""
+        recent = np.stack([q for _, q in self._recent] + [pos])
+        rects = self.overlay.draw_trails(img, [recent[:, i] for i in range(recent.shape[1])])
+        rects += self.overlay.draw_vehicles(img, pos, quat)
+        rects.append(caption(img, self._caption(t)))
+        return rects
 
     def _write_video_frame(self, t: float, pos: np.ndarray, quat: np.ndarray) -> None:
         if self._video is None:
             self._tmp = Path(tempfile.mkdtemp(prefix="testbed-video-"))
             self._video = VideoWriter(self._tmp / "video.mp4",
                                       fps=self.camera.config.rate_hz * self.video_speed,
-                                      annotate=False, qp=_VIDEO_QP, preset="ultrafast")
-        self._video.append(self.draw(t, pos, quat))
+                                      annotate=False, qp=_VIDEO_QP, preset="ultrafast",
+                                      threads=_VIDEO_THREADS)
+        background = self.background()
+        h, w = background.shape[:2]
+        if h % 2 or w % 2:  # the writer pads odd sizes: whole frames
+            self._video.append(self.draw(t, pos, quat))
+        else:  # only what moved is restored, drawn and converted (_Canvas)
+            if self._canvas is None or self._canvas.background is not background:
+                self._canvas = _Canvas(background)
+            self._canvas.restore()
+            rects = self._paint(self._canvas.rgb, t, pos, quat)
+            self._video.append_i420(self._canvas.commit(rects))
         self.frames_drawn += 1
 
     def _close_segment(self) -> None:
@@ -219,10 +290,17 @@ class RunPictures:
         for j, k in enumerate(picks):  # oldest first: each one blended into the room, newer on top
             alpha = self.fade + (1.0 - self.fade) * j / max(1, len(picks) - 1)
             layer = img.copy()
-            self.overlay.draw_vehicles(layer, seg.pos[k], seg.quat[k], labels=(k == picks[-1]))
-            changed = cv2.threshold(cv2.cvtColor(cv2.absdiff(layer, img), cv2.COLOR_RGB2GRAY),
+            rects = self.overlay.draw_vehicles(layer, seg.pos[k], seg.quat[k],
+                                               labels=(k == picks[-1]))
+            if not rects:
+                continue
+            x0, y0 = min(r[0] for r in rects), min(r[1] for r in rects)  # where they were drawn
+            x1, y1 = max(r[2] for r in rects), max(r[3] for r in rects)
+            roi, drawn = img[y0:y1, x0:x1], layer[y0:y1, x0:x1]
+            changed = cv2.threshold(cv2.cvtColor(cv2.absdiff(drawn, roi), cv2.COLOR_RGB2GRAY),
                                     0, 255, cv2.THRESH_BINARY)[1]
-            cv2.copyTo(cv2.addWeighted(layer, alpha, clean, 1.0 - alpha, 0.0), changed, img)
+            cv2.copyTo(cv2.addWeighted(drawn, alpha, clean[y0:y1, x0:x1], 1.0 - alpha, 0.0),
+                       changed, roi)
         times = [seg.times[k] for k in picks]
         head = f"t = {times[0]:.1f} ... {times[-1]:.1f} s, {len(picks)} instants"
         if self.iteration is not None:
@@ -265,7 +343,9 @@ class RunPictures:
             shutil.move(str(self._video.path), target)
             shutil.rmtree(self._tmp, ignore_errors=True)
             fps = self._video.fps
+            self._feed_cpu_s = self._video.feed_cpu_s
             result.update(video=target.name, video_frames=self._video.frames_written,
+                          video_bytes=target.stat().st_size,
                           video_fps=round(fps, 6), video_speed=self.video_speed,
                           video_duration_s=round(self._video.frames_written / fps, 3),
                           video_size=[self.camera.config.width, self.camera.config.height])
@@ -274,5 +354,6 @@ class RunPictures:
         self.busy_cpu_s += time.thread_time() - cpu
         result["pictures_wall_s"] = round(self.busy_s, 3)
         result["pictures_cpu_s"] = round(self.busy_cpu_s, 3)
+        result["pictures_feed_cpu_s"] = round(self._feed_cpu_s, 3)
         self._result = result
         return dict(result)

@@ -29,6 +29,7 @@ API::
     project_tracks(camera, positions (T,N,3)) -> (T,N,2) pixels, NaN where out of view
     write_png(path, rgb) -> Path
     with VideoWriter(path, fps=10.0) as video: video.append(frame_or_rgb, time=None)
+    video.append_i420(yuv)                          # a frame already in I420, (3H/2, W) uint8
     write_video(path, frames, fps) -> Path          # frames: Frames or (H,W,3) uint8 arrays
 
 A whole run's pictures, drawn rather than rendered frame by frame: :mod:`testbed.pictures`.
@@ -39,6 +40,7 @@ from __future__ import annotations
 import logging
 import queue as _queue
 import threading
+import time as _time
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -249,12 +251,16 @@ class VideoWriter:
     The size is fixed by the first frame; odd dimensions are padded by one edge pixel. With
     ``annotate`` a :class:`Frame`'s simulated time is written in the corner. Frames go to ffmpeg
     as YUV 4:2:0 (converted here, half the bytes of RGB) from a thread of their own, so the
-    encoder runs while the caller goes on; at most ``queue`` frames wait for it.
+    encoder runs while the caller goes on; at most ``queue`` frames wait for it. A caller that
+    keeps its frame in I420 already (updating only what changed) gives it to
+    :meth:`append_i420`. ``threads``: x264's threads (None: its default, 1.5 per core; 1 costs
+    about 15 % less CPU for small frames, where the frame threads' hand-overs dominate).
+    :attr:`feed_cpu_s`: CPU seconds of the thread converting and sending frames to ffmpeg.
     """
 
     def __init__(self, path: str | Path, fps: float = 10.0, crf: int = 23,
                  annotate: bool = True, queue: int = 8, preset: str = "veryfast",
-                 qp: int | None = None) -> None:
+                 qp: int | None = None, threads: int | None = None) -> None:
         if not fps > 0:
             raise ValueError(f"fps must be > 0, got {fps}")
         if not 0 <= crf <= 51:
@@ -267,7 +273,9 @@ class VideoWriter:
         self.crf = int(crf)
         self.annotate = annotate
         self.preset = preset  # x264's speed/size trade-off: "ultrafast" ... "veryslow"
+        self.threads = threads
         self.frames_written = 0
+        self.feed_cpu_s = 0.0
         self._size: tuple[int, int] | None = None  # (height, width) of the input frames
         self._queue: _queue.Queue = _queue.Queue(maxsize=max(1, queue))
         self._thread: threading.Thread | None = None
@@ -281,7 +289,8 @@ class VideoWriter:
             fps=self.fps, codec="libx264", quality=None, macro_block_size=1,
             ffmpeg_log_level="error",
             output_params=(["-qp", str(self.qp)] if self.qp is not None else ["-crf", str(self.crf)])
-            + ["-preset", self.preset, "-movflags", "+faststart"],
+            + ["-preset", self.preset, "-movflags", "+faststart"]
+            + (["-threads", str(self.threads)] if self.threads else []),
         )
         gen.send(None)
         self._thread = threading.Thread(target=self._encode, args=(gen,), daemon=True,
@@ -289,10 +298,12 @@ class VideoWriter:
         self._thread.start()
 
     def _encode(self, gen) -> None:
+        start = _time.thread_time()
         try:
             while (frame := self._queue.get()) is not None:
                 if self._error is None:  # converted here: OpenCV and the pipe release the GIL
-                    gen.send(cv2.cvtColor(frame, cv2.COLOR_RGB2YUV_I420))
+                    gen.send(frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_RGB2YUV_I420))
+                self.feed_cpu_s = _time.thread_time() - start
             gen.close()
         except BaseException as exc:  # handed to the caller at the next append or close
             self._error = exc
@@ -323,6 +334,22 @@ class VideoWriter:
             rgb = rgb.copy()
             _put_text(rgb, f"t = {time:6.2f} s", (8, 24))
         self._queue.put(np.array(rgb, order="C", copy=True))  # the caller may reuse its array
+        self.frames_written += 1
+
+    def append_i420(self, yuv: np.ndarray) -> None:
+        """Add one frame already in I420: (3H/2, W) uint8 (Y, then U and V of H/2 x W/2 each, as
+        ``cv2.COLOR_RGB2YUV_I420`` gives), H and W even; copied, the caller may reuse it."""
+        self._raise()
+        yuv = np.asarray(yuv)
+        if yuv.dtype != np.uint8 or yuv.ndim != 2 or yuv.shape[0] % 3 or yuv.shape[1] % 2:
+            raise ValueError(f"expected a (3H/2, W) uint8 I420 frame, H and W even, got "
+                             f"{yuv.shape} {yuv.dtype}")
+        h, w = yuv.shape[0] * 2 // 3, yuv.shape[1]
+        if self._thread is None:
+            self._open(h, w)
+        elif (h, w) != self._size:
+            raise ValueError(f"frame of size {(h, w)}, the video is {self._size}")
+        self._queue.put(yuv.copy())
         self.frames_written += 1
 
     def close(self) -> Path:
