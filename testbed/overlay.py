@@ -63,20 +63,23 @@ def _pt(px: np.ndarray) -> np.ndarray:
     return np.round(px * _ONE).astype(np.int32)
 
 
-def _rect(points: np.ndarray, margin: float, shape: tuple[int, ...]) -> Rect | None:
-    """The pixels within ``margin`` of fixed-point points (..., 2) (``_SHIFT`` bits), clipped to an
-    image of ``shape``; None when there are no points or none of the rectangle is in the image."""
-    pts = np.asarray(points).reshape(-1, 2)
-    if not len(pts):
-        return None
-    lo, hi = pts.min(axis=0) / _ONE - margin, pts.max(axis=0) / _ONE + margin
-    x0, y0 = max(0, int(np.floor(lo[0]))), max(0, int(np.floor(lo[1])))
-    x1, y1 = min(shape[1], int(np.ceil(hi[0])) + 1), min(shape[0], int(np.ceil(hi[1])) + 1)
-    return (x0, y0, x1, y1) if x1 > x0 and y1 > y0 else None
+def _boxes(px: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per row of pixels (K, P, 2), the lowest and highest (K, 2) of those where ``ok`` (K, P)
+    (infinite where none is)."""
+    return (np.where(ok[..., None], px, np.inf).min(axis=1),
+            np.where(ok[..., None], px, -np.inf).max(axis=1))
 
 
-def _stack(points: list[np.ndarray]) -> np.ndarray:
-    return np.concatenate([np.asarray(q).reshape(-1, 2) for q in points])
+def _rects(lo: np.ndarray, hi: np.ndarray, margin: float, shape: tuple[int, ...]) -> list[Rect]:
+    """The pixel rectangles within ``margin`` of boxes ``lo``..``hi`` (K, 2), clipped to an image
+    of ``shape``; empty boxes (infinite) or wholly outside left out."""
+    good = np.all(np.isfinite(lo) & np.isfinite(hi), axis=1)
+    a = np.floor(np.where(good[:, None], lo, 0) - margin)
+    b = np.ceil(np.where(good[:, None], hi, 0) + margin) + 1
+    x0, y0 = np.maximum(a, 0).astype(int).T
+    x1, y1 = np.minimum(b[:, 0], shape[1]).astype(int), np.minimum(b[:, 1], shape[0]).astype(int)
+    return [(int(x0[k]), int(y0[k]), int(x1[k]), int(y1[k])) for k in range(len(lo))
+            if good[k] and x1[k] > x0[k] and y1[k] > y0[k]]
 
 
 def caption(image: np.ndarray, lines: Sequence[str], corner: str = "top-left") -> Rect:
@@ -122,6 +125,8 @@ class Overlay:
         self.thick = max(1, round(h / 480))
         self.font = max(0.4, h / 1600.0)
         self._shape: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._colours: list[tuple[int, int, int]] | None = None
+        self._labels: dict[str, tuple[int, int, int]] = {}  # name -> text width, height, baseline
 
     # ----------------------------------------------------------------- projection helpers
     def _project(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -260,22 +265,37 @@ class Overlay:
             self._segments(img, tgt + np.array([[-d, 0, 0], [0, -d, 0]]),
                            tgt + np.array([[d, 0, 0], [0, d, 0]]), col, self.thick + 1)
 
-    def draw_trails(self, img: np.ndarray, trails: Sequence[np.ndarray],
+    def pixels(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World points (..., 3) m as the fixed-point pixels (..., 2) int32 the drawing takes, and
+        (...) True where in front of the camera (for :meth:`draw_tracks`)."""
+        px, front = self._project(points)
+        return _pt(px), front
+
+    def draw_trails(self, img: np.ndarray, trails: np.ndarray,
                     thick: int | None = None) -> list[Rect]:
-        """Vehicle ``i``'s recent path ``trails[i]`` (K, 3) m as a line in its colour; the
-        rectangles drawn in."""
-        rects = []
-        for i, tr in enumerate(trails):
-            tr = np.asarray(tr, float).reshape(-1, 3)
-            if len(tr) < 2:
-                continue
-            px, front = self._project(tr)
-            pts = _pt(px[front])
-            if len(pts) >= 2:
-                col = tuple(int(c) for c in self.colours[i % len(self.colours)])
-                cv2.polylines(img, [pts], False, col, thick or self.thick, cv2.LINE_AA, _SHIFT)
-                rects.append(_rect(pts, (thick or self.thick) + 2, img.shape))
-        return [r for r in rects if r is not None]
+        """The vehicles' paths ``trails`` (K, N, 3) m (K instants of N vehicles), each as a line
+        in its vehicle's colour; the rectangles drawn in."""
+        return self.draw_tracks(img, *self.pixels(np.asarray(trails, float)), thick=thick)
+
+    def draw_tracks(self, img: np.ndarray, px: np.ndarray, front: np.ndarray,
+                    thick: int | None = None) -> list[Rect]:
+        """:meth:`draw_trails` from :meth:`pixels` already projected: ``px`` (K, N, 2), ``front``
+        (K, N) (a trail's old points projected once, when sampled)."""
+        thick = thick or self.thick
+        tracks = np.ascontiguousarray(np.swapaxes(px, 0, 1))  # (N, K, 2): one line per vehicle
+        seen = np.swapaxes(front, 0, 1)
+        lines = seen.sum(axis=1) >= 2
+        for i in np.flatnonzero(lines):
+            pts = tracks[i] if seen[i].all() else tracks[i][seen[i]]
+            cv2.polylines(img, [pts], False, self._colour(i), thick, cv2.LINE_AA, _SHIFT)
+        lo, hi = _boxes(tracks[lines] / _ONE, seen[lines])
+        return _rects(lo, hi, thick + 2, img.shape)
+
+    def _colour(self, i: int) -> tuple[int, int, int]:
+        """Vehicle ``i``'s colour as OpenCV takes it."""
+        if self._colours is None:
+            self._colours = [tuple(int(c) for c in col) for col in self.colours]
+        return self._colours[i % len(self._colours)]
 
     def _body_shape(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """A vehicle in its body frame (m): the rotor hubs (4, 3), a propeller disc about its hub
@@ -319,20 +339,17 @@ class Overlay:
         arm_px = np.stack([np.broadcast_to(c_px[:, None], h_px.shape), h_px], axis=2)  # (K, 4, 2, 2)
         discs_ok, shadow_ok = f_d.all(axis=2), f_s.all(axis=1)
         drop_ok = f_c & f_g
+        drop_px = np.stack([g_px, c_px], axis=1)  # (K, 2, 2): the line down to the floor
         dark = (35, 35, 40)
-        margin = self.thick + 4
-        rects = []
+        lo, hi = _boxes(px, front)  # each vehicle's box, its label added below
+        labelled = labels and len(self.names) <= 12
         for k, i in enumerate(order):
-            drawn = [s_px[k]] if shadow_ok[k] else []
-            drawn += [g_px[k][None], c_px[k][None]] if drop_ok[k] else []
-            col = tuple(int(c) for c in self.colours[i % len(self.colours)])
+            col = self._colour(i)
             if shadow_ok[k]:
                 cv2.fillPoly(img, [s_px[k]], (95, 95, 95), cv2.LINE_8, _SHIFT)
             if drop_ok[k]:
-                cv2.polylines(img, [np.stack([g_px[k], c_px[k]])], False, (110, 110, 110), 1,
-                              cv2.LINE_8, _SHIFT)
+                cv2.polylines(img, [drop_px[k]], False, (110, 110, 110), 1, cv2.LINE_8, _SHIFT)
             if not f_c[k]:
-                rects.append(_rect(_stack(drawn), margin, img.shape) if drawn else None)
                 continue
             arms = [arm_px[k, r] for r in range(4) if arms_ok[k, r]]
             cv2.polylines(img, arms, False, dark, self.thick + 1, cv2.LINE_AA, _SHIFT)
@@ -341,16 +358,21 @@ class Overlay:
             cv2.polylines(img, polys, True, dark, 1, cv2.LINE_AA, _SHIFT)
             c = (int(px_c[k, 0]), int(px_c[k, 1]))
             cv2.circle(img, c, self.thick + 2, dark, -1, cv2.LINE_AA)
-            drawn += arms + polys + [c_px[k][None]]
-            if labels and len(self.names) <= 12:
+            if labelled:
                 org = (c[0] + 10, c[1] - 12)
                 cv2.putText(img, self.names[i], org, cv2.FONT_HERSHEY_SIMPLEX,
                             self.font * 1.2, col, self.thick, cv2.LINE_AA)
-                (tw, th), base = cv2.getTextSize(self.names[i], cv2.FONT_HERSHEY_SIMPLEX,
-                                                 self.font * 1.2, self.thick)
-                drawn.append(np.array([[org[0], org[1] - th], [org[0] + tw, org[1] + base]]) * _ONE)
-            rects.append(_rect(_stack(drawn), margin, img.shape))
-        return [r for r in rects if r is not None]
+                tw, th, base = self._label_size(self.names[i])
+                lo[k] = np.minimum(lo[k], (org[0], org[1] - th))
+                hi[k] = np.maximum(hi[k], (org[0] + tw, org[1] + base))
+        return _rects(lo, hi, self.thick + 4, img.shape)
+
+    def _label_size(self, name: str) -> tuple[int, int, int]:
+        if name not in self._labels:
+            (tw, th), base = cv2.getTextSize(name, cv2.FONT_HERSHEY_SIMPLEX, self.font * 1.2,
+                                             self.thick)
+            self._labels[name] = (tw, th, base)
+        return self._labels[name]
 
 
 def _rotations(q: np.ndarray) -> np.ndarray:
@@ -358,8 +380,8 @@ def _rotations(q: np.ndarray) -> np.ndarray:
     q = np.where(np.all(np.isfinite(q), axis=1, keepdims=True), q, [0.0, 0.0, 0.0, 1.0])
     q = q / np.linalg.norm(q, axis=1, keepdims=True)
     x, y, z, w = q.T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-    ], axis=1)
+    r = np.empty((len(q), 3, 3))
+    r[:, 0, 0], r[:, 0, 1], r[:, 0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)
+    r[:, 1, 0], r[:, 1, 1], r[:, 1, 2] = 2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)
+    r[:, 2, 0], r[:, 2, 1], r[:, 2, 2] = 2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)
+    return r

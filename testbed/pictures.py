@@ -143,8 +143,9 @@ class RunPictures:
         self.do_timelapse = timelapse
         self.do_video = video
         self.trail_s = float(trail_s)
-        # poses sampled for the trails and the time-lapse paths: 20 Hz, or twice the frame rate
-        self._trail_step = min(0.05, 0.5 / camera.config.rate_hz) if camera.config.rate_hz > 0 else 0.05
+        # poses sampled for the trails and the time-lapse paths: 10 Hz (chords of 10 cm at most at
+        # 1 m/s), or every frame of a faster video
+        self._trail_step = min(0.1, 1.0 / camera.config.rate_hz) if camera.config.rate_hz > 0 else 0.1
         self.fade = float(fade)
         self.targets = None if targets is None else np.asarray(targets, float).reshape(-1, 3)
         self.iteration: int | None = None
@@ -159,7 +160,8 @@ class RunPictures:
         self._background: np.ndarray | None = None
         self._canvas: _Canvas | None = None
         self._pi: np.ndarray | None = None
-        self._recent: list[tuple[float, np.ndarray]] = []  # (t, positions) within trail_s
+        # (t, the positions' pixels and in-front flags: Overlay.pixels) within trail_s
+        self._recent: list[tuple[float, np.ndarray, np.ndarray]] = []
         self._segment = _Segment()
         self._images: list[np.ndarray] = []
         self._places: list[list[int]] = []
@@ -202,8 +204,8 @@ class RunPictures:
         if not (sample or video or mark):
             return  # most control ticks: the poses are not read
         pos, quat = self._poses()
-        if sample:
-            self._recent.append((t, pos))
+        if sample:  # projected once, drawn in every frame of the next trail_s
+            self._recent.append((t, *self.overlay.pixels(pos)))
         while self._recent and self._recent[0][0] < t - self.trail_s:
             self._recent.pop(0)
         if self.do_timelapse and (sample or mark):  # a segment ends where it was marked
@@ -253,8 +255,10 @@ class RunPictures:
 
     def _paint(self, img: np.ndarray, t: float, pos: np.ndarray, quat: np.ndarray) -> list[Rect]:
         """What moves, drawn over the room in ``img``: trails, vehicles, caption; where."""
-        recent = np.stack([q for _, q in self._recent] + [pos])
-        rects = self.overlay.draw_trails(img, [recent[:, i] for i in range(recent.shape[1])])
+        now_px, now_front = self.overlay.pixels(pos)
+        px = np.stack([q[1] for q in self._recent] + [now_px])
+        front = np.stack([q[2] for q in self._recent] + [now_front])
+        rects = self.overlay.draw_tracks(img, px, front)
         rects += self.overlay.draw_vehicles(img, pos, quat)
         rects.append(caption(img, self._caption(t)))
         return rects
@@ -283,8 +287,7 @@ class RunPictures:
         if len(seg.times) < 2:
             return
         img = self.background().copy()
-        pos = np.stack(seg.pos)
-        self.overlay.draw_trails(img, [pos[:, i] for i in range(pos.shape[1])])
+        self.overlay.draw_trails(img, np.stack(seg.pos))
         picks = np.unique(np.round(np.linspace(0, len(seg.times) - 1, self.exposures)).astype(int))
         clean = img.copy()
         for j, k in enumerate(picks):  # oldest first: each one blended into the room, newer on top

@@ -154,3 +154,30 @@ def test_bins_are_shaded_by_pi_and_outlined(room):
     edge = np.array([[0.0, -1.0, 0.0]])  # between bins 0 and 1
     (c, r), = cam.project(edge)[0]
     assert np.abs(img[int(r) - 1:int(r) + 2, int(c) - 1:int(c) + 2] - 200).max() > 60
+
+
+def test_video_frames_redraw_only_what_moved_and_equal_a_whole_redraw(room, tmp_path):
+    """The video's frame is kept between frames: only the rectangles drawn in (trails, vehicles,
+    caption) are restored and converted to I420 again; every frame equals the whole frame drawn
+    afresh, as the encoder takes it, through turns, climbs, a new target and a new iteration."""
+    cid, vehicles, cam, overlay = room
+    pics = RunPictures(cam, vehicles, overlay, exposures=3, timelapse=False)
+    sent = []
+    pics._write_video_frame = (lambda t, pos, quat, write=pics._write_video_frame:
+                               (write(t, pos, quat), sent.append((pics.draw(t, pos, quat),
+                                                                  pics._canvas.yuv.copy()))))
+    for k in range(300):  # 6.2 s: trails grow, then lose their tails; vehicle 1 jumps at 2 s
+        t = k / 48.0
+        for i, b in enumerate(vehicles):
+            q = p.getQuaternionFromEuler([0.3 * np.sin(t), 0.2, t + i])
+            jump = [0.0, -1.5 if i == 1 and k >= 96 else 0.0, 0.6 * np.sin(t)]
+            p.resetBasePositionAndOrientation(b, (path_of(i, t) + jump).tolist(), q,
+                                              physicsClientId=cid)
+        pics.frame(t, iteration=1 + (k > 70), iterations=2,
+                   targets=np.array([path_of(i, 6.0) for i in range(2)]) if k == 40 else None)
+    pics.finish(tmp_path)
+    assert len(sent) == 63
+    for k, (whole, yuv) in enumerate(sent):
+        assert np.array_equal(cv2.cvtColor(whole, cv2.COLOR_RGB2YUV_I420), yuv), k
+    moved = np.any(sent[10][0] != sent[11][0], axis=2)
+    assert 0 < moved.sum() < 0.05 * moved.size  # a frame differs from the last in a few places
