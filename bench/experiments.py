@@ -11,7 +11,7 @@ against the run's CPU, and the video's frame rate, size and PSNR (every 10th fra
 encoder against the same frame decoded from the file).
 
     python bench/experiments.py [--repeats N] [--with-d-sim] [--with-d-damage] [--only a,b,c,d]
-                                [--skip-bare]
+                                [--skip-bare] [--video-fps F]
 """
 
 from __future__ import annotations
@@ -79,8 +79,10 @@ class KeptFrames:
 
 
 def timed(name: str, backend: str, damage_fraction: float = 0.0, psnr_every: int = 0,
-          **outputs) -> tuple[float, float, dict]:
+          video_fps: float | None = None, **outputs) -> tuple[float, float, dict]:
     exp = load_experiment(name)
+    if video_fps:  # the video's frame rate: the room camera's
+        outputs["camera"] = dataclasses.replace(exp.outputs.camera, rate_hz=video_fps)
     if damage_fraction:
         # Issue 8's claim: 20 % of the agents lost at iteration 20, the formation repaired by 35.
         rng = np.random.default_rng(exp.seed)
@@ -144,6 +146,8 @@ def main() -> None:
     ap.add_argument("--with-d-damage", action="store_true",
                     help="D on the ideal backend with 20 %% of the agents lost at iteration 20")
     ap.add_argument("--only", default="a,b,c,d")
+    ap.add_argument("--video-fps", type=float, default=None,
+                    help="C: the video's frame rate (default: the experiment's camera rate_hz)")
     ap.add_argument("--skip-bare", action="store_true",
                     help="C: no run without every output (the pictures' share only)")
     args = ap.parse_args()
@@ -167,7 +171,8 @@ def main() -> None:
         walls, sims, cpus, draw_cpus, feed_cpus, enc_cpus = [], [], [], [], [], []
         for _ in range(args.repeats):
             wall, sim, rep = timed(name, backend, 0.2 if key == "d-damage" else 0.0,
-                                   psnr_every=10 if key == "c" else 0)
+                                   psnr_every=10 if key == "c" else 0,
+                                   video_fps=args.video_fps if key == "c" else None)
             walls.append(wall)
             sims.append(sim)
             cpus.append(rep["cpu_s"])

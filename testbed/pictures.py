@@ -157,7 +157,8 @@ class RunPictures:
         self.failed = False
         self._marked = False  # a segment was marked: images of marked segments only
         self._base: np.ndarray | None = None  # the rendered room, vehicles painted out
-        self._background: np.ndarray | None = None
+        self._markers: np.ndarray | None = None  # the room's markers over it (for the shares pi)
+        self._background: np.ndarray | None = None  # and the targets
         self._canvas: _Canvas | None = None
         self._pi: np.ndarray | None = None
         # (t, the positions' pixels and in-front flags: Overlay.pixels) within trail_s
@@ -198,7 +199,7 @@ class RunPictures:
             self._background = None
         if pi is not None and (self._pi is None or not np.array_equal(pi, self._pi)):
             self._pi = np.asarray(pi, float)
-            self._background = None
+            self._markers = self._background = None
         sample = not self._recent or t - self._recent[-1][0] >= self._trail_step - 1e-9
         video = self.do_video and self.camera.take_due(t)
         if not (sample or video or mark):
@@ -233,8 +234,10 @@ class RunPictures:
             f = self.camera.capture(0.0)
             mask = cv2.dilate(f.mask(self.body_ids).astype(np.uint8), np.ones((5, 5), np.uint8))
             self._base = cv2.inpaint(f.rgb, mask, 5, cv2.INPAINT_TELEA) if mask.any() else f.rgb
+        if self._markers is None:
+            self._markers = self.overlay.background(self._base, self._pi)
         if self._background is None:
-            self._background = self.overlay.background(self._base, self._pi)
+            self._background = self._markers.copy()
             if self.targets is not None:
                 self.overlay.draw_targets(self._background, self.targets)
         return self._background
