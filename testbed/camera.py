@@ -105,7 +105,9 @@ class CameraConfig:
     light_direction: Vec3 = field(default=(0.4, 0.6, 1.0), metadata=spec(
         doc="direction towards the light, world frame"))
     renderer: Literal["tiny", "egl"] = "tiny"
-    rate_hz: float = field(default=10.0, metadata=spec(ge=0.0, le=1000.0, unit="Hz",
+    # 5 Hz: a run's video plays at flight speed at 5 frames a second (x264 costs ~2 ms a 1280 x 720
+    # frame even when it repeats the last, so the frame rate sets the pictures' share of a run)
+    rate_hz: float = field(default=5.0, metadata=spec(ge=0.0, le=1000.0, unit="Hz",
                            doc="frames per simulated second for capture_if_due (0: never)"))
 
     def __post_init__(self) -> None:

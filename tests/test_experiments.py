@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 import cv2
+import imageio_ffmpeg
 import numpy as np
 import pytest
 
@@ -105,6 +106,10 @@ def test_c_psg_mpc_reaches_one_vehicle_per_quadrant(runs):
     for moved, places in zip(r["transitions"], r["timelapse_places"]):
         assert moved == 0 or max(places) >= 2, (r["transitions"], r["timelapse_places"])
     assert (out / "video.mp4").stat().st_size > 10_000
+    # at flight speed: 1280 x 720 at 5 frames a second, as long as the flight (within 10 %)
+    meta = next(imageio_ffmpeg.read_frames(str(out / "video.mp4")))
+    assert meta["size"] == (1280, 720) and meta["fps"] == pytest.approx(5.0)
+    assert abs(meta["duration"] - r["duration_s"]) <= 0.1 * r["duration_s"]
     assert (out / "bag" / "metadata.yaml").exists()
 
 

@@ -164,7 +164,7 @@ class OutputsConfig:
     timelapse: bool = True
     video: bool = True
     bag: bool = True
-    camera: CameraConfig = CameraConfig(width=1280, height=720, rate_hz=10.0)  # fitted to the room
+    camera: CameraConfig = CameraConfig(width=1280, height=720, rate_hz=5.0)  # fitted to the room
     video_speed: float = field(default=1.0, metadata=spec(gt=0.0, le=1000.0, doc=(
         "simulated seconds per video second: 1 plays the video at flight speed")))
     timelapse_exposures: int = field(default=8, metadata=spec(ge=2, le=100))
