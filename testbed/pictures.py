@@ -4,12 +4,17 @@ The room is rendered once by the camera (PyBullet), the vehicles painted out of 
 (``cv2.inpaint`` over their segmentation mask); the room's markers (:class:`Overlay.background`)
 go on top. Every frame after that is drawn, not rendered (see :mod:`testbed.overlay`): trails,
 targets, the vehicles from their true poses read from PyBullet, a caption with the time, the PSG
-iteration and the video's speed. So the video can show every frame at flight speed for a small
-share of the run's time (``bench/experiments.py`` measures it: :attr:`RunPictures.busy_s`).
+iteration and the video's speed. The video's frame is kept from one frame to the next
+(:class:`_Canvas`): only the rectangles the moving things were drawn in, this frame and the last,
+are restored from the room and converted to the encoder's I420 again, so a frame costs about
+1.5 ms to draw at 1280 x 720 with four vehicles; the encoder (x264, one thread, a process of its
+own) about 2-3 ms more, the same for a frame identical to the last, so the frame rate sets the
+pictures' share of a run (``bench/experiments.py`` measures it: :attr:`RunPictures.busy_cpu_s`,
+``VideoWriter.feed_cpu_s`` and the encoder's process).
 
-- **video**: a frame each ``1 / camera.config.rate_hz`` simulated seconds, played at
-  ``rate_hz * video_speed`` frames per second: at ``video_speed = 1`` it lasts as long as the
-  flight;
+- **video**: a frame each ``1 / camera.config.rate_hz`` simulated seconds (5 Hz by default: the
+  experiment's ``[outputs.camera] rate_hz``), played at ``rate_hz * video_speed`` frames per
+  second: at ``video_speed = 1`` it lasts as long as the flight;
 - **time-lapse**: one image per *segment* (a marked frame ends one: for PSG, an iteration; what
   follows the last mark, the landing, is in the video only), or of the whole run when nothing
   was marked: the segment's paths under ``exposures`` instants of it (the newest opaque, older
