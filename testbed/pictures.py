@@ -51,7 +51,7 @@ log = logging.getLogger(__name__)
 # x264 at a constant quantizer: 20 % less encoder CPU than crf 26 at 1280 x 720 (no rate-control
 # analysis), and a PSNR of 45 dB or more on every frame of C's room (crf 26: 43.6 dB at worst)
 _VIDEO_QP = 22
-_VIDEO_THREADS = 1  # one x264 thread: ~15 % less encoder CPU than its default 3 on two cores
+_VIDEO_THREADS = 1  # one x264 thread: 10-13 % less encoder CPU than its default (3 on two cores) on C
 
 
 class _Canvas:
