@@ -23,6 +23,7 @@ API::
     cam = Camera(client_id, CameraConfig(position=(-4, -4, 3), target=(0, 0, 1)), name="room")
     cam = Camera(client_id, CameraConfig().fitted(room_lo, room_hi))
     frame = cam.capture(t)          # Frame: time s, rgb (H,W,3) uint8, segmentation (H,W) int32
+    cam.capture(t, window=(x0, y0, x1, y1), scale=1.0)  # those pixels of it only, or fewer
     frame = cam.capture_if_due(t)   # a Frame at config.rate_hz of simulated time, else None
     cam.take_due(t)                 # True when a frame is due (the schedule moves on), no render
     frame.mask(body_ids)            # (H,W) bool: pixels of those bodies
@@ -273,23 +274,41 @@ class Camera:
                         return True
         return False
 
-    def capture(self, t: float) -> Frame:
-        """Render a frame now, stamped with simulated time ``t`` s."""
+    def capture(self, t: float, window: tuple[int, int, int, int] | None = None,
+                scale: float = 1.0) -> Frame:
+        """Render a frame now, stamped with simulated time ``t`` s: the whole image, or only its
+        pixels ``window`` = (x0, y0, x1, y1) (columns x0..x1-1, rows y0..y1-1: the pixels the whole
+        image has there), at ``scale`` times the resolution (0.5: half the width and height, a
+        quarter of TinyRenderer's cost, which is per pixel)."""
         c = self.config
+        x0, y0, x1, y1 = window if window is not None else (0, 0, c.width, c.height)
+        if not (0 <= x0 < x1 <= c.width and 0 <= y0 < y1 <= c.height):
+            raise ValueError(f"window {window} is not inside the {c.width} x {c.height} image")
+        if not 0 < scale <= 1:
+            raise ValueError(f"scale must be in (0, 1], got {scale}")
+        w, h = max(1, round((x1 - x0) * scale)), max(1, round((y1 - y0) * scale))
+        proj = self._proj_gl
+        if window is not None:  # an off-axis frustum through the window's part of the image
+            lo, hi = 2 * x0 / c.width - 1, 2 * x1 / c.width - 1
+            top, bottom = 1 - 2 * y0 / c.height, 1 - 2 * y1 / c.height
+            crop = np.array([[2 / (hi - lo), 0, 0, -(hi + lo) / (hi - lo)],
+                             [0, 2 / (top - bottom), 0, -(top + bottom) / (top - bottom)],
+                             [0, 0, 1, 0], [0, 0, 0, 1]])
+            proj = (crop @ self.projection).T.ravel().tolist()
         renderer = self._renderer()
         self.renderer_used = "egl" if renderer == p.ER_BULLET_HARDWARE_OPENGL else "tiny"
         _, _, rgba, depth, seg = p.getCameraImage(
-            c.width, c.height, viewMatrix=self._view_gl, projectionMatrix=self._proj_gl,
+            w, h, viewMatrix=self._view_gl, projectionMatrix=proj,
             shadow=int(c.shadow), lightDirection=list(c.light_direction), renderer=renderer,
             physicsClientId=self.client_id,
         )
-        rgba = np.asarray(rgba, dtype=np.uint8).reshape(c.height, c.width, 4)
+        rgba = np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)
         self.frames += 1
         return Frame(
             time=float(t),
             rgb=np.ascontiguousarray(rgba[:, :, :3]),
-            segmentation=np.asarray(seg, dtype=np.int32).reshape(c.height, c.width),
-            depth_buffer=np.asarray(depth, dtype=np.float32).reshape(c.height, c.width),
+            segmentation=np.asarray(seg, dtype=np.int32).reshape(h, w),
+            depth_buffer=np.asarray(depth, dtype=np.float32).reshape(h, w),
             camera=self.name, near_m=c.near_m, far_m=c.far_m,
         )
 

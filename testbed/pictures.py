@@ -236,9 +236,9 @@ class RunPictures:
         """The room with its markers and the targets (rendered once, vehicles painted out; the
         markers redrawn when the targets or the desired shares change)."""
         if self._base is None:
-            f = self.camera.capture(0.0)
-            mask = cv2.dilate(f.mask(self.body_ids).astype(np.uint8), np.ones((5, 5), np.uint8))
-            self._base = cv2.inpaint(f.rgb, mask, 5, cv2.INPAINT_TELEA) if mask.any() else f.rgb
+            rgb, seg = self._render_room()
+            mask = cv2.dilate(np.isin(seg, self.body_ids).astype(np.uint8), np.ones((5, 5), np.uint8))
+            self._base = cv2.inpaint(rgb, mask, 5, cv2.INPAINT_TELEA) if mask.any() else rgb
         if self._markers is None:
             self._markers = self.overlay.background(self._base, self._pi)
         if self._background is None:
@@ -246,6 +246,45 @@ class RunPictures:
             if self.targets is not None:
                 self.overlay.draw_targets(self._background, self.targets)
         return self._background
+
+    def _render_room(self) -> tuple[np.ndarray, np.ndarray]:
+        """The room's image and segmentation at the camera's resolution, for a quarter of the cost
+        of rendering it: rendered at half the resolution, then every body small in the picture
+        (a bar; not the floor or a wall, of one colour, nor a vehicle) again at full resolution
+        over its box (:meth:`Camera.capture` of a window: the same pixels a whole image has)."""
+        cam, c = self.camera, self.camera.config
+        half = cam.capture(0.0, scale=0.5)
+        rgb = cv2.resize(half.rgb, (c.width, c.height), interpolation=cv2.INTER_LINEAR)
+        seg = cv2.resize(half.segmentation, (c.width, c.height), interpolation=cv2.INTER_NEAREST)
+        for x0, y0, x1, y1 in self._small_bodies():
+            f = cam.capture(0.0, window=(x0, y0, x1, y1))
+            rgb[y0:y1, x0:x1], seg[y0:y1, x0:x1] = f.rgb, f.segmentation
+        return rgb, seg
+
+    def _small_bodies(self, margin: int = 3, large: float = 0.25) -> list[Rect]:
+        """The image boxes of the bodies other than the vehicles whose box (the projection of
+        their bounding box in the world: a body without a collision shape has none and stays at
+        half resolution) covers less than ``large`` of the image and is wholly in front."""
+        cam, cid = self.camera, self.camera.client_id
+        w, h = cam.config.width, cam.config.height
+        boxes = []
+        for k in range(p.getNumBodies(physicsClientId=cid)):
+            body = p.getBodyUniqueId(k, physicsClientId=cid)
+            if body in self.body_ids:
+                continue
+            for link in range(-1, p.getNumJoints(body, physicsClientId=cid)):
+                lo, hi = p.getAABB(body, link, physicsClientId=cid)
+                corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                                    for z in (lo[2], hi[2])])
+                depth = corners @ cam.view[2, :3] + cam.view[2, 3]  # negative in front
+                if not (np.all(np.isfinite(corners)) and np.all(depth < -cam.config.near_m)):
+                    continue  # partly behind the camera: large, at half resolution
+                px = cam.project(corners)[0]
+                x0, y0 = np.maximum(np.floor(px.min(axis=0)) - margin, 0).astype(int)
+                x1, y1 = np.minimum(np.ceil(px.max(axis=0)) + margin + 1, (w, h)).astype(int)
+                if x1 > x0 and y1 > y0 and (x1 - x0) * (y1 - y0) < large * w * h:
+                    boxes.append((int(x0), int(y0), int(x1), int(y1)))
+        return boxes
 
     def _caption(self, t: float) -> list[str]:
         text = f"t = {t:6.2f} s"

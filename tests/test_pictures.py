@@ -181,3 +181,35 @@ def test_video_frames_redraw_only_what_moved_and_equal_a_whole_redraw(room, tmp_
         assert np.array_equal(cv2.cvtColor(whole, cv2.COLOR_RGB2YUV_I420), yuv), k
     moved = np.any(sent[10][0] != sent[11][0], axis=2)
     assert 0 < moved.sum() < 0.05 * moved.size  # a frame differs from the last in a few places
+
+
+def test_room_rendered_at_half_resolution_with_small_bodies_at_full(tmp_path):
+    """The room's image costs a quarter of a render: half resolution, then every small body (a
+    bar) rendered again at full resolution over its box; its pixels are those of a whole render,
+    the floor's within a grey level."""
+    cid = p.connect(p.DIRECT)
+    try:
+        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[6, 6, 0.05], physicsClientId=cid)
+        vis = p.createVisualShape(p.GEOM_BOX, halfExtents=[6, 6, 0.05],
+                                  rgbaColor=[0.78, 0.78, 0.75, 1], physicsClientId=cid)
+        p.createMultiBody(0, col, vis, [0, 0, -0.05], physicsClientId=cid)
+        bars = []
+        for x, y in ((-1.0, 0.5), (1.2, -0.8)):  # thin: 2 to 4 pixels wide in this picture
+            col = p.createCollisionShape(p.GEOM_CYLINDER, radius=0.03, height=2.0,
+                                         physicsClientId=cid)
+            vis = p.createVisualShape(p.GEOM_CYLINDER, radius=0.03, length=2.0,
+                                      rgbaColor=[0.62, 0.45, 0.25, 1], physicsClientId=cid)
+            bars.append(p.createMultiBody(0, col, vis, [x, y, 1.0], physicsClientId=cid))
+        cam = Camera(cid, CFG)
+        pics = RunPictures(cam, [], Overlay(cam, SceneMarkers(LO, HI), ()), video=False)
+        rgb, seg = pics._render_room()
+        whole = cam.capture(0.0)
+        on_bars = whole.mask(bars)
+        assert on_bars.sum() > 200
+        assert np.array_equal(rgb[on_bars], whole.rgb[on_bars])
+        assert np.array_equal(seg == bars[0], whole.mask(bars[0]))
+        assert np.abs(rgb.astype(int) - whole.rgb).mean() < 1.0
+        with pytest.raises(ValueError, match="window"):
+            cam.capture(0.0, window=(10, 0, 10, 20))
+    finally:
+        p.disconnect(cid)
