@@ -98,13 +98,11 @@ def fly(path: Path, seconds: float, pace: float = 0.0, on_tick=None, **rec_kwarg
             raw = fleet.poses()  # its times on the bag's ns grid, as BagRecorder.watch hands them out
             snap = PoseSnapshot(raw.positions, raw.quaternions, on_ns_grid(raw.capture_times),
                                 on_ns_grid(raw.arrival_times), raw.valid)
-            before = {n: len(flown.mocap[n]) for n in NAMES}
             for i, n in enumerate(NAMES):
                 if snap.valid[i] and (not flown.mocap[n] or flown.mocap[n][-1][0] != snap.capture_times[i]):
                     flown.mocap[n].append((snap.capture_times[i], snap.arrival_times[i],
                                            snap.positions[i].copy(), snap.quaternions[i].copy()))
-            wrote = rec.record_mocap(snap)
-            assert wrote == sum(len(flown.mocap[n]) - before[n] for n in NAMES)
+            rec.record_mocap(snap)
             for ev in fleet.events():
                 flown.safety.append(ev)
                 rec.record_event(ev)
@@ -520,8 +518,17 @@ def test_round_trip_of_a_full_experiment_c_run(tmp_path):
                       seed=exp.seed, backend="ideal", simulated=True, clock=be.fleet.clock,
                       clock_step_s=be.fleet.clock.dt, handle_signals=False, scene=scene_of(exp))
     tee = _Tee(rec)
+    watched = rec.watch(be.fleet)  # it records the poses the loop reads: the loop does not
+    reads = []
+    poses = watched.poses
+
+    def read():
+        reads.append(poses())
+        return reads[-1]
+
+    watched.poses = read
     with rec:
-        result = run_experiment(exp, rec.watch(be.fleet), truth=be.truth, recorder=tee)
+        result = run_experiment(exp, watched, truth=be.truth, recorder=tee)
     assert result.ended_by == "completed"
     bag = read_bag(tmp_path / "c")
     names = bag.names
@@ -529,13 +536,12 @@ def test_round_trip_of_a_full_experiment_c_run(tmp_path):
     setpoints = {n: [] for n in names}
     truth = {n: [] for n in names}
     plans, psg, safety, infeasible = [], [], [], []
+    for snap in reads:
+        for i, n in enumerate(names):
+            if snap.valid[i] and (not mocap[n] or mocap[n][-1][0] != snap.capture_times[i]):
+                mocap[n].append((snap.capture_times[i], snap.arrival_times[i], snap.positions[i], snap.quaternions[i]))
     for name, args, kwargs in tee.calls:
-        if name == "record_mocap":
-            snap = args[0]
-            for i, n in enumerate(names):
-                if snap.valid[i] and (not mocap[n] or mocap[n][-1][0] != snap.capture_times[i]):
-                    mocap[n].append((snap.capture_times[i], snap.arrival_times[i], snap.positions[i], snap.quaternions[i]))
-        elif name == "record_setpoints":
+        if name == "record_setpoints":
             t, rows, b = args
             for i, n in enumerate(rows):
                 if b.mask is None or b.mask[i]:
@@ -669,8 +675,9 @@ def test_a_real_run_process_killed_with_sigterm_halfway(tmp_path):
     sp = bag.setpoints["cf1"].times
     assert reached - 1e-6 <= sp[-1] < full - 3.0  # the first half, not the second
     gaps = np.diff(sp)
-    assert np.median(gaps) <= 0.021 and gaps.max() < 0.5  # setpoints all the way, at 50 Hz (paced to the
-    # wall clock: a loaded machine delays a tick now and then)
+    # setpoints all the way, at 50 Hz: 90 % of the ticks at least (paced to the wall clock, on a
+    # 10 ms lockstep: a loaded machine delays a tick now and then, to the next step or later)
+    assert len(sp) >= 0.9 * (sp[-1] - sp[0]) / 0.02 and gaps.max() < 0.5
     assert len(bag.psg) >= 1
     for n in bag.names:  # motion capture all the way to the landing
         m = bag.mocap[n]
@@ -777,12 +784,12 @@ def test_recorder_refuses_bad_input(tmp_path):
     # a repeated snapshot (an occluded vehicle) writes nothing new; an invalid row never
     snap = PoseSnapshot(np.ones((2, 3)), np.tile([0, 0, 0, 1.0], (2, 1)), np.array([0.5, np.nan]),
                         np.array([0.51, np.nan]), np.array([True, False]))
-    assert rec.record_mocap(snap) == 1
-    assert rec.record_mocap(snap) == 0
+    rec.record_mocap(snap)
+    rec.record_mocap(snap)
     # rows labelled by names: row 0 is cf2's now (taken, as rows says), row 1 (cf1) is invalid
-    assert rec.record_mocap(("cf2", "cf1"), snap, np.array([0, 1])) == 1
-    assert rec.record_mocap(MocapSamples(["cf2", "cf2"], np.zeros((2, 3)), np.tile([0, 0, 0, 1.0], (2, 1)),
-                                         np.array([0.6, 0.7]), np.array([0.61, 0.71]))) == 2
+    rec.record_mocap(("cf2", "cf1"), snap, np.array([0, 1]))
+    rec.record_mocap(MocapSamples(["cf2", "cf2"], np.zeros((2, 3)), np.tile([0, 0, 0, 1.0], (2, 1)),
+                                  np.array([0.6, 0.7]), np.array([0.61, 0.71])))
     rec.record_event(SafetyEvent(0.8, "cf1", "infeasible:not_converged", "SCP gave up"))
     rec.close()
     rec.close()  # twice is fine

@@ -20,8 +20,10 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from hil.record import messages as M  # noqa: E402
+from hil.record.batches import to_body  # noqa: E402
 from hil.record.encode import Encoder  # noqa: E402
 from hil.record.layout import Layout, Plain, layout_of  # noqa: E402
+from hil.record.samples import MocapBlock  # noqa: E402
 
 NAMES = ("cf1", "cf2", "vehicle_long_name")  # names of different lengths: layouts differ
 STORE = M.make_typestore()
@@ -30,6 +32,7 @@ NS = 10**9
 
 floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
 stamps = st.integers(0, 2**31 * NS - 1)
+seconds = st.floats(0.0, 2.0**31 - 1.0)  # fleet-clock times
 vec3 = st.lists(floats, min_size=3, max_size=3)
 vec4 = st.lists(floats, min_size=4, max_size=4)
 
@@ -69,22 +72,23 @@ def _ser(msg, msgtype) -> bytes:
 
 
 @settings(max_examples=25, deadline=None)
-@given(st.lists(st.tuples(st.integers(0, 2), stamps, stamps, vec3, vec4), min_size=1, max_size=12),
+@given(st.lists(st.tuples(st.integers(0, 2), seconds, seconds, vec3, vec4), min_size=1, max_size=12),
        st.integers(1, 3))
 def test_mocap_messages_equal_serialize_cdr(samples, rounds):
-    """``/vicon/`` and ``/tf``: the same samples recorded ``rounds`` times (the first time a set
-    of frames goes through Plain, then through its Layout); every message equal."""
+    """``/vicon/`` and ``/tf``: the same samples recorded ``rounds`` times as given (the first
+    time a set of frames goes through Plain, then through its Layout); every message equal."""
     enc, out = _encoder()
     want = []
     for _ in range(rounds):
-        rows = [(i, c, a, p, q) for i, c, a, p, q in samples]
-        enc.vicon(rows)
-        want += [(f"/vicon/{NAMES[i]}/{NAMES[i]}", a, _ser(_tf(c, f"vicon/{NAMES[i]}/{NAMES[i]}", p, q), M.T_TF))
-                 for i, c, a, p, q in rows]
-        seen = max(r[1] for r in rows)
-        enc.tf([(i, c, p, q) for i, c, _, p, q in rows], seen)
-        want.append(("/tf", seen, _ser(TY[M.T_TFMSG](transforms=[_tf(c, NAMES[i], p, q) for i, c, _, p, q in rows]),
-                                       M.T_TFMSG)))
+        cols = list(zip(*samples))
+        k = len(samples)
+        seen = max(round(c * 1e9) for c in cols[1])
+        enc.mocap(MocapBlock(np.array(cols[0]), np.array(cols[1]), np.array(cols[2]), np.ones(k, dtype=bool),
+                             np.array(cols[3]), np.array(cols[4]), tf_ns=seen, force=True))
+        want += [(f"/vicon/{NAMES[i]}/{NAMES[i]}", round(a * 1e9),
+                  _ser(_tf(round(c * 1e9), f"vicon/{NAMES[i]}/{NAMES[i]}", p, q), M.T_TF)) for i, c, a, p, q in samples]
+        want.append(("/tf", seen, _ser(TY[M.T_TFMSG](transforms=[_tf(round(c * 1e9), NAMES[i], p, q)
+                                                                 for i, c, _, p, q in samples]), M.T_TFMSG)))
     enc.emit()
     assert out == want
     assert enc.count == len(want)
@@ -97,10 +101,12 @@ def test_truth_messages_equal_serialize_cdr(ns, rows, rounds):
     enc, out = _encoder()
     p = np.array([r[0] for r in rows])
     q = np.array([r[1] for r in rows])
-    v, w = [r[2] for r in rows], [r[3] for r in rows]
+    world = np.array([r[2] + r[3] for r in rows])  # velocity, angular velocity in the world frame
+    body = to_body(q, world.reshape(3, 2, 3).transpose(0, 2, 1))  # the Odometry's twist: body frame
+    v, w = body[:, :, 0], body[:, :, 1]
     want = []
     for _ in range(rounds):
-        enc.truth(ns, [0, 1, 2], p, q, v, w)
+        enc.truth(ns, (0, 1, 2), np.concatenate((p, q, world), axis=1), True)
         for i, n in enumerate(NAMES):
             cov = np.zeros(36)
             pose = TY["geometry_msgs/msg/PoseWithCovariance"](
@@ -127,7 +133,7 @@ def test_setpoint_messages_equal_serialize_cdr(ns, vals, sent, rounds):
     arr = np.array(vals)
     want = []
     for _ in range(rounds):
-        enc.setpoints(ns, [0, 1, 2], arr, np.array(sent))
+        enc.setpoints(ns, (0, 1, 2), arr, np.array(sent))
         idx = [i for i in range(3) if sent[i]]
         zero = [0.0, 0.0, 0.0]
         point = TY["trajectory_msgs/msg/MultiDOFJointTrajectoryPoint"](

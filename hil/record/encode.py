@@ -18,28 +18,18 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from drones.rotations import quat_to_matrix
 from rosbags.typesys.store import Typestore
 
 from hil.record import messages as M
 from hil.record.contents import NORMAL_EVENT_KINDS
+from hil.record.batches import NS, SUB, TickQueue
 from hil.record.layout import Layout, Plain, layout_of
+from hil.record.samples import MocapBlock, MocapSelection
 
-__all__ = ["Encoder", "to_body"]
+__all__ = ["Encoder"]
 
-NS = M.NS
 Write = Callable[[Any, int, Any], None]
 MAX_LAYOUTS = 256  # layouts of sets of frames or vehicles kept (each seen twice at least)
-
-
-def to_body(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """World vectors ``v`` (N, 3), or (N, 3, K) for K vectors per row, in the body frames of the
-    quaternions ``q`` (N, 4) xyzw: ``R(q)^T v``, NaN where ``q`` is zero or not finite."""
-    with np.errstate(invalid="ignore", divide="ignore"):
-        r = quat_to_matrix(q)
-    out = np.matmul(np.swapaxes(r, 1, 2), v if v.ndim == 3 else v[:, :, None])
-    out[~(np.einsum("ij,ij->i", q, q) > 0)] = np.nan
-    return out if v.ndim == 3 else out[:, :, 0]
 
 
 def _tf_paths(at: str = "") -> list[tuple[str, str]]:
@@ -63,31 +53,14 @@ def _joint_paths(j: int) -> list[tuple[str, str]]:
             + [(f"{at}{part}.{j}.linear.{c}", "f8") for part in ("velocities", "accelerations") for c in "xyz"])
 
 
-def _yaw_zw(yaw: float) -> tuple[float, float]:
-    """The z and w of the quaternion of a rotation by ``yaw`` rad about z (NaN: not finite)."""
-    if not math.isfinite(yaw):
-        return math.nan, math.nan
-    return math.sin(yaw / 2), math.cos(yaw / 2)
-
-
-class _Group:
-    """The queued messages of one layout: their rows and their slots ``[connection, ns, data]``."""
-
-    __slots__ = ("layout", "rows", "slots")
-
-    def __init__(self, layout: Layout | Plain) -> None:
-        self.layout = layout
-        self.rows: list[list] = []
-        self.slots: list[list] = []
-
-
 class Encoder:
     """Fills, serializes and writes the messages of a bag of vehicles ``names`` (see the module
     docstring): ``conns`` maps each topic to its connection, ``write(connection, log ns, data)``
     is the open ``Writer``'s. ``count`` messages recorded so far (written by :meth:`emit`), the
     latest at ``last_ns``."""
 
-    def __init__(self, store: Typestore, names: Sequence[str], conns: dict[str, Any], write: Write) -> None:
+    def __init__(self, store: Typestore, names: Sequence[str], conns: dict[str, Any], write: Write,
+                 selection: MocapSelection | None = None) -> None:
         self.store = store
         self.ty = ty = store.types
         self._ser = store.serialize_cdr
@@ -109,46 +82,53 @@ class Encoder:
         self.odom_conns = [conns.get(f"/truth/{n}/odom") for n in names]
         self.tf_conn = conns[M.TOPIC_TF]
         self.plan_points: list[list] = [[] for _ in names]  # per vehicle: (pose, point) pairs, grown as needed
-        self._out: list[list] = []  # [connection, ns, data] in the order recorded; data None until emit
-        self._groups: dict[tuple, _Group] = {}  # layouts kept
-        self._seen: dict[tuple, int] = {}  # layouts of sets (of frames, of vehicles) seen once
-        self._pending: list[_Group] = []  # groups with queued rows
+        self.selection = selection or MocapSelection(len(names), 0, "bag")  # what motion capture is new
+        self._ticks = TickQueue(self.vicon_conns, self.odom_conns, self.tf_conn, self.setpoints_conn, len(names),
+                                self.selection)
+        self._records = 0  # records so far: a record's messages have sequence numbers from record * SUB on
+        self._seq = self.reserve()  # the sequence number of the next message put: the order of the bag
+        self._plain: list[tuple[int, Any, int, Any]] = []  # (seq, connection, ns, CDR bytes)
+        self._layouts: dict[tuple, Layout | Plain] = {}  # kept
+        self._seen: dict[tuple, int] = {}  # messages of sets (of frames, of vehicles) seen so far
 
     def put(self, topic: str, ns: int, msg: Any, msgtype: str) -> None:
         """Serialize ``msg`` now and queue it on ``topic`` at log time ``ns``."""
-        self._out.append([self.conns[topic], ns, self._ser(msg, msgtype)])
-        self._wrote(1, ns)
+        self._plain.append((self._seq, self.conns[topic], ns, self._ser(msg, msgtype)))
+        self._seq += 1
 
     def emit(self) -> None:
-        """Serialize every queued row (a layout at a time) and write every queued message, in order."""
-        for g in self._pending:
-            for slot, data in zip(g.slots, g.layout.pack(g.rows)):
-                slot[2] = data
-            g.rows, g.slots = [], []
-        self._pending = []
-        out, self._out = self._out, []
+        """Serialize every queued tick message (a layout at a time) and write every queued
+        message, in the order they were recorded."""
+        parts = self._ticks.parts() if self._ticks else []
+        if not parts and not self._plain:
+            return
+        seqs, conns, times, datas = [], [], [], []
+        for part in parts:
+            k = len(part.seq)
+            seqs.append(part.seq)
+            conns += [part.conn] * k
+            times += part.ns.tolist()
+            datas += self._layout(part.key, k).pack(part.rows)
+        if self._plain:
+            s, c, t, d = zip(*self._plain)
+            seqs.append(np.array(s, dtype=np.int64))
+            conns += c
+            times += t
+            datas += d
+            self._plain = []
+        order = np.argsort(np.concatenate(seqs), kind="stable").tolist()
         write = self._write
-        for conn, ns, data in out:
-            write(conn, ns, data)
+        for j in order:
+            write(conns[j], times[j], datas[j])
+        self.count += len(order)
+        self.last_ns = max(self.last_ns, max(times))
 
-    def _queue(self, key: tuple, conn: Any, ns: int, row: list) -> None:
-        """Queue a message of layout ``key`` (see :meth:`_group`) on ``conn`` at ``ns``."""
-        g = self._groups.get(key)
-        if g is None:
-            g = self._group(key)
-        if not g.rows:
-            self._pending.append(g)
-        slot = [conn, ns, None]
-        g.rows.append(row)
-        g.slots.append(slot)
-        self._out.append(slot)
-        self.count += 1
-        if ns > self.last_ns:
-            self.last_ns = ns
-
-    def _group(self, key: tuple) -> _Group:
-        """A new group of layout ``key``: kept for a vehicle's topic, and for a set of frames or
-        vehicles seen before (while fewer than MAX_LAYOUTS are kept); else used once (Plain)."""
+    def _layout(self, key: tuple, k: int) -> Layout | Plain:
+        """The layout of ``key`` for ``k`` messages: kept for a vehicle's topic, and for a set of
+        frames or vehicles seen twice (while fewer than MAX_LAYOUTS are kept); else used once."""
+        lay = self._layouts.get(key)
+        if lay is not None:
+            return lay
         kind, what = key
         if kind == "vicon":
             msgtype, template, paths = M.T_TF, self.vicon_msgs[what], _tf_paths()
@@ -167,17 +147,21 @@ class Encoder:
         else:
             if len(self._seen) > 16 * MAX_LAYOUTS:
                 self._seen.clear()
-            seen = self._seen[key] = self._seen.get(key, 0) + 1
-            keep = seen >= 2 and len(self._groups) < MAX_LAYOUTS + 2 * len(self.names)
+            seen = self._seen[key] = self._seen.get(key, 0) + k
+            keep = seen >= 2 and len(self._layouts) < MAX_LAYOUTS + 2 * len(self.names)
         if not keep:
-            return _Group(Plain(self.store, msgtype, template, paths))
-        g = self._groups[key] = _Group(layout_of(self.store, msgtype, template, paths))
-        return g
+            return Plain(self.store, msgtype, template, paths)
+        lay = self._layouts[key] = layout_of(self.store, msgtype, template, paths)
+        return lay
 
-    def _wrote(self, k: int, ns: int) -> None:
-        self.count += k
-        if ns > self.last_ns:
-            self.last_ns = ns
+    def reserve(self) -> int:
+        """The first sequence number of a new record (its messages follow it in the bag)."""
+        self._records += 1
+        return self._records * SUB
+
+    def resume(self, seq: int) -> None:
+        """The messages put from now on are those of the record of sequence number ``seq``."""
+        self._seq = seq
 
     # --- templates ----------------------------------------------------------------------------
     def header(self, ns: int, frame: str = M.WORLD) -> Any:
@@ -230,55 +214,30 @@ class Encoder:
         lin.x, lin.y, lin.z = a
 
     # --- what a run records -------------------------------------------------------------------
-    def vicon(self, rows: Sequence[tuple]) -> None:
-        """Samples ``(vehicle index, capture ns, arrival ns, p, q)``, each on its vicon_bridge
-        topic, stamped with its capture time and logged at its arrival."""
-        queue, conns = self._queue, self.vicon_conns
-        for i, c, a, p, q in rows:
-            queue(("vicon", i), conns[i], a, [*divmod(c, NS), *p, *q])
+    def mocap(self, block: MocapBlock, seq: int | None = None) -> None:
+        """Motion-capture samples (:class:`hil.record.samples.MocapBlock`): each new one on its
+        vicon_bridge topic, stamped with its capture time and logged at its arrival; with the
+        block's ``tf_ns``, the new ones in one ``/tf`` (``world`` to ``<name>``) logged then.
+        ``seq``: the record's first sequence number (:meth:`reserve`; default a new one)."""
+        self._ticks.mocap(self.reserve() if seq is None else seq, block)
 
-    def tf(self, rows: Sequence[tuple], seen_ns: int) -> None:
-        """Samples ``(vehicle index, capture ns, p, q)`` the run saw at ``seen_ns``: one ``/tf``
-        (``world`` to ``<name>``, stamped with the capture times) logged then."""
-        if not rows:
-            return
-        row: list = []
-        for _, c, p, q in rows:
-            row += [*divmod(c, NS), *p, *q]
-        self._queue(("tf", tuple(r[0] for r in rows)), self.tf_conn, seen_ns, row)
-
-    def setpoints(self, ns: int, idx: Sequence[int], vals: np.ndarray, sent: np.ndarray | None) -> None:
+    def setpoints(self, ns: int, idx: Sequence[int], vals: np.ndarray, sent: np.ndarray | None,
+                  seq: int | None = None) -> None:
         """The setpoints sent at ``ns`` to vehicles ``idx``: ``vals`` (N, 10) rows of position,
         velocity, acceleration and yaw; ``sent`` (N,) bool: the rows sent (None: all). One
         ``/setpoints`` with one joint per vehicle sent."""
-        if sent is not None:
-            idx, vals = [i for i, k in zip(idx, sent.tolist()) if k], vals[sent]
-        row = [*divmod(ns, NS)]
-        for r in vals.tolist():
-            row += [*r[0:3], *_yaw_zw(r[9]), *r[3:9]]
-        self._queue(("sp", tuple(idx)), self.setpoints_conn, ns, row)
+        if sent is not None and not sent.all():
+            idx, vals = tuple(i for i, k in zip(idx, sent.tolist()) if k), vals[sent]
+        self._ticks.setpoints(self.reserve() if seq is None else seq, ns, tuple(idx), vals)
 
-    def truth(self, ns: int, idx: Sequence[int], p: np.ndarray, q: np.ndarray, v: Sequence[Sequence[float]] | None,
-              w: Sequence[Sequence[float]] | None) -> None:
-        """Ground truth of vehicles ``idx``: ``p`` (N, 3) m, ``q`` (N, 4) xyzw, velocity ``v`` and
-        angular velocity ``w`` (N, 3) in the body frame (the Odometry's child frame, as ROS has
-        it; NaN: not known; None: neither given). Poses with a finite position and quaternion go
-        on ``/tf`` as ``truth/<name>``; a ``/truth/<name>/odom`` is written when a velocity was
-        given (or the pose is not finite: nothing is lost), so a pose is not written twice."""
-        queue, conns, isfinite = self._queue, self.odom_conns, math.isfinite
-        stamp = divmod(ns, NS)
-        unknown = [math.nan] * 3
-        frames, row, n = [], [], len(self.names)
-        for k, (i, pi, qi) in enumerate(zip(idx, p.tolist(), q.tolist())):
-            pose_ok = all(map(isfinite, pi)) and all(map(isfinite, qi))
-            if pose_ok:
-                frames.append(n + i)
-                row += [*stamp, *pi, *qi]
-            if v is not None or w is not None or not pose_ok:
-                vi, wi = (unknown if v is None else v[k]), (unknown if w is None else w[k])
-                queue(("odom", i), conns[i], ns, [*stamp, *pi, *qi, *vi, *wi])
-        if frames:
-            queue(("tf", tuple(frames)), self.tf_conn, ns, row)
+    def truth(self, ns: int, idx: tuple[int, ...], rows: np.ndarray, twists: bool, seq: int | None = None) -> None:
+        """Ground truth of vehicles ``idx``: ``rows`` (N, 13) position m, quaternion xyzw,
+        velocity m/s and angular velocity rad/s, world frame (NaN: not known); ``twists``: a
+        velocity was given. Poses with a finite position and quaternion go on ``/tf`` as
+        ``truth/<name>``; a ``/truth/<name>/odom`` (its twist in the body frame, the Odometry's
+        child frame as ROS has it) is written when a velocity was given (or the pose is not
+        finite: nothing is lost), so a pose is not written twice."""
+        self._ticks.truth(self.reserve() if seq is None else seq, ns, idx, rows, twists)
 
     def plan(self, ns: int, i: int, times_ns: Sequence[int], p: Sequence[Sequence[float]],
              v: Sequence[Sequence[float]], a: Sequence[Sequence[float]]) -> None:

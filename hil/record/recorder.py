@@ -35,11 +35,10 @@ import numpy as np
 
 from hil.interface import Clock, Fleet, MocapArrivals, PoseSnapshot, SafetyEvent, SetpointBatch, VehicleStatus
 from hil.record.contents import BagError, Contact, InfeasibleEvent, MocapSamples, SignalExit
-from hil.record.encode import to_body
 from hil.record import metadata
 from hil.record.messages import load_msg_definitions
 from hil.record.scene import Scene
-from hil.record.samples import MocapSelection, as_array, on_ns_grid
+from hil.record.samples import MocapBlock, on_ns_grid
 from hil.record.signals import SignalGuard
 from hil.record.writer import BagWriter, WriterConfig
 
@@ -114,14 +113,15 @@ class BagRecorder:
         if not self._path.parent.is_dir():
             raise BagError(f"cannot create bag {self._path}: no folder {self._path.parent}")
         self._index = {n: i for i, n in enumerate(self._names)}
-        self._label_idx: dict[tuple[str, ...], list[int]] = {}
+        self._label_idx: dict[tuple[str, ...], tuple[int, ...]] = {}
+        self._all = np.arange(len(self._names), dtype=np.int64)
         self._origin = int(time_origin_ns)
         self._clock = clock
         self._simulated = bool(simulated)
         self._lock = threading.RLock()
         self._guard = SignalGuard(f"bag {self._path}")
         self._closed = False
-        self._mocap_sel = MocapSelection(len(self._names), self._origin, str(self._path))
+        self._last_snapshot: dict[tuple, bytes] = {}  # per kind of snapshot: the capture times of the last
         self._watching = False
         self._fleet_events: dict[int, SafetyEvent] = {}
         version = metadata.project_version() if project_version is None else project_version
@@ -129,7 +129,7 @@ class BagRecorder:
         info, custom = metadata.run_metadata(self._names, experiment_name, experiment_text, int(seed), version,
                                              backend, self._simulated, clock_step_s, self._origin)
         cfg = WriterConfig(self._path, self._names, self._simulated, load_msg_definitions(), custom, info,
-                           self._ns(t0), float(flush_interval_s), scene)
+                           self._ns(t0), float(flush_interval_s), scene, self._origin)
         try:
             self._bag = BagWriter(cfg, self._lock)
         except BagError:
@@ -164,51 +164,74 @@ class BagRecorder:
 
     # --- the recording API --------------------------------------------------------------------
     def record_mocap(self, data: PoseSnapshot | MocapSamples | Sequence[str], snapshot: PoseSnapshot | None = None,
-                     rows: np.ndarray | None = None, *, seen: bool = True) -> int:
-        """Record motion-capture samples; returns how many were recorded. Three forms:
+                     rows: np.ndarray | None = None, *, seen: bool = True) -> None:
+        """Record motion-capture samples. Three forms:
 
         - ``record_mocap(snapshot)``: rows in the recorder's ``names`` order, deduplicated: a
-          vehicle's sample is recorded when it is valid and its capture time is new (an occluded
-          vehicle repeats its last sample; vicon_bridge publishes nothing then);
+          vehicle's sample is recorded when it is valid and captured after every sample of it
+          recorded before (an occluded vehicle repeats its last sample; vicon_bridge publishes
+          nothing then);
         - ``record_mocap(names, snapshot, rows=None)``: the same with rows labelled by ``names``;
           ``rows`` (indices) limits it to those rows;
         - ``record_mocap(MocapSamples(...))``: every row as given.
 
         Each sample goes to its ``/vicon/`` topic at its arrival time and, the first time the
         run sees it, with the others it sees then to ``/tf`` at the clock's time now.
-        ``seen=False`` is a background poll (:meth:`watch`): the run does not see these yet."""
-        if isinstance(data, MocapSamples):
+        ``seen=False`` is a background poll (:meth:`watch`): the run does not see these yet.
+        Which samples are new is worked out when the queue is written, for many records at
+        once (:mod:`hil.record.samples`)."""
+        force = isinstance(data, MocapSamples)
+        if force:
             labels = tuple(data.names)
         elif isinstance(data, PoseSnapshot):
-            data, labels = data, self._names
+            labels = self._names
         elif snapshot is not None:
             data, labels = snapshot, tuple(data)
         else:
             raise TypeError("record_mocap takes a PoseSnapshot, MocapSamples, or (names, snapshot, rows)")
-        picked = self._mocap_sel.select(self._labels(labels, "mocap"), data, rows, seen)
-        if picked is None:
-            return 0
-        new, tf = picked
-        now = self._ns(self._clock.now()) if self._clock is not None else max(r[1] for r in new + tf)
-        self._do(self._mocap, new, tf, now)
-        self._mocap_sel.written(new, tf)
-        return len(new)
+        idx = self._all if labels == self._names else np.array(self._labels(labels, "mocap"), dtype=np.int64)
+        m = len(idx)
+        caps = np.array(data.capture_times, dtype=float).reshape(-1)
+        if not force:
+            key, slot = caps.tobytes(), (labels, seen, None if rows is None else np.asarray(rows).tobytes())
+            if key == self._last_snapshot.get(slot):
+                return  # the same samples as the last snapshot (the common case when polled often)
+            self._last_snapshot[slot] = key
+        try:
+            arrs = np.array(data.arrival_times, dtype=float).reshape(m)
+            valid = np.ones(m, dtype=bool) if force else np.array(data.valid, dtype=bool).reshape(m)
+            block = MocapBlock(idx, caps.reshape(m), arrs, valid, np.array(data.positions, dtype=float).reshape(m, 3),
+                               np.array(data.quaternions, dtype=float).reshape(m, 4))
+        except ValueError as err:
+            raise BagError(f"{self._path}: motion capture of {m} vehicles: {err}") from err
+        if force and not (np.isfinite(caps).all() and np.isfinite(arrs).all()):
+            raise BagError(f"{self._path}: motion-capture times must be finite, got {caps}, {arrs}")
+        if rows is not None and not force:
+            picked = np.zeros(m, dtype=bool)
+            picked[np.asarray(rows, dtype=np.int64).reshape(-1)] = True
+            valid &= picked
+        if seen or force:
+            if self._clock is not None:
+                tf_ns = self._ns(self._clock.now())
+            else:  # no clock: when the newest of them was captured
+                tf_ns = self._ns(float(np.max(caps[valid & np.isfinite(caps)], initial=0.0)))
+            block = MocapBlock(*block.arrays(), tf_ns, force)
+        if m:
+            self._tick(self._enc.mocap, block)
 
-    def record_arrivals(self, arrivals: MocapArrivals) -> int:
+    def record_arrivals(self, arrivals: MocapArrivals) -> None:
         """Record the samples a backend's tap saw arrive (:class:`hil.interface.MocapArrivals`,
-        rows of the recorder's ``names``) on their ``/vicon/`` topics, at their arrival times;
-        ``/tf`` gets them when the run reads them (``record_mocap`` of its snapshot). Returns
-        how many were recorded."""
-        new = self._mocap_sel.arrivals(arrivals)
-        if new is None:
-            return 0
-        self._do(self._enc.vicon, new)
-        self._mocap_sel.written(new, ())
-        return len(new)
-
-    def _mocap(self, new: list[tuple], tf: list[tuple], now: int) -> None:
-        self._enc.vicon(new)
-        self._enc.tf(tf, now)
+        rows of the recorder's ``names``, arrays the recorder may keep) on their ``/vicon/``
+        topics, at their arrival times: each captured after every sample of its vehicle recorded
+        before; ``/tf`` gets them when the run reads them (``record_mocap`` of its snapshot)."""
+        a = arrivals
+        if not (np.isfinite(a.capture_times).all() and np.isfinite(a.arrival_times).all()):
+            raise BagError(f"{self._path}: motion-capture times must be finite, got {a.capture_times}, "
+                           f"{a.arrival_times}")
+        k = len(a.vehicle)
+        if k:
+            self._tick(self._enc.mocap, MocapBlock(a.vehicle, a.capture_times, a.arrival_times, np.ones(k, dtype=bool),
+                                                 a.positions, a.quaternions))
 
     def record_setpoints(self, time_s: float, names: Sequence[str], batch: SetpointBatch) -> None:
         """Record the setpoints sent at ``time_s`` (fleet clock, s); ``names`` label the batch's
@@ -216,13 +239,16 @@ class BagRecorder:
         labels = tuple(names)
         idx = self._labels(labels, "setpoints")
         n = len(labels)
-        try:  # one copy: written later
-            vals = np.hstack([np.reshape(batch.positions, (n, 3)), np.reshape(batch.velocities, (n, 3)),
-                              np.reshape(batch.accelerations, (n, 3)), np.reshape(batch.yaws, (n, 1))]).astype(float)
+        vals = np.empty((n, 10))  # one copy: written later
+        try:
+            vals[:, 0:3] = np.reshape(batch.positions, (n, 3))
+            vals[:, 3:6] = np.reshape(batch.velocities, (n, 3))
+            vals[:, 6:9] = np.reshape(batch.accelerations, (n, 3))
+            vals[:, 9] = np.reshape(batch.yaws, n)
             sent = None if batch.mask is None else np.array(batch.mask, dtype=bool).reshape(n)
         except ValueError as err:
             raise BagError(f"{self._path}: setpoints for {n} vehicles: {err}") from err
-        self._do(self._enc.setpoints, self._ns(time_s), idx, vals, sent)
+        self._tick(self._enc.setpoints, self._ns(time_s), idx, vals, sent)
 
     def record_psg(self, time_s: float, iteration: int, hellinger_distance: float, current_bins: np.ndarray,
                    target_bins: np.ndarray, xi: np.ndarray | None = None, agents: Sequence[str] | None = None) -> None:
@@ -305,38 +331,30 @@ class BagRecorder:
         labels = tuple(names)
         idx = self._labels(labels, "truth")
         n = len(labels)
-        p = as_array(positions, n, 3)  # copies: written later
-        q = np.full((n, 4), math.nan) if quaternions is None else as_array(quaternions, n, 4)
-        v = w = None  # the Odometry's twist is in the body frame
-        if velocities is not None or angular_velocities is not None:
-            vw = np.full((n, 3, 2), math.nan)
-            for k, a in enumerate((velocities, angular_velocities)):
-                if a is not None:
-                    vw[:, :, k] = as_array(a, n, 3)
-            vw = to_body(q, vw)
-            v, w = vw[:, :, 0].tolist(), vw[:, :, 1].tolist()
-        cs = self._contacts(contacts)
-        ns = self._ns(time_s)
+        rows = np.full((n, 13), math.nan)  # one copy: written later
+        for lo, k, a in ((0, 3, positions), (3, 4, quaternions), (7, 3, velocities), (10, 3, angular_velocities)):
+            if a is not None:
+                try:
+                    rows[:, lo:lo + k] = np.reshape(a, (n, k))
+                except ValueError as err:
+                    raise BagError(f"{self._path}: truth for {n} vehicles: expected {n} x {k} values, "
+                                   f"got shape {np.shape(a)}") from err
+        twists = velocities is not None or angular_velocities is not None
+        cs = self._contacts(contacts) if contacts else ()
+        self._tick(self._enc.truth, self._ns(time_s), idx, rows, twists)
+        if cs:
+            self._do(self._write_contacts, cs)
 
-        def write() -> None:
-            self._enc.truth(ns, idx, p, q, v, w)
-            for c in cs:
-                self._enc.contact(*c)
-
-        self._do(write)
+    def _write_contacts(self, cs: Sequence[tuple]) -> None:
+        for c in cs:
+            self._enc.contact(*c)
 
     def record_contacts(self, contacts: Iterable[Contact | dict]) -> None:
         """Record physics contacts (simulated runs only): :class:`Contact` objects or dicts with
         ``time`` s and ``bodies`` (two names), optionally ``position`` (3,) m and ``normal_force`` N."""
         if not self._simulated:
             raise BagError(f"{self._path}: contacts recorded in a bag of a non-simulated run")
-        cs = self._contacts(contacts)
-
-        def write() -> None:
-            for c in cs:
-                self._enc.contact(*c)
-
-        self._do(write)
+        self._do(self._write_contacts, self._contacts(contacts))
 
     def watch(self, fleet: Fleet, mocap_poll_s: float | None = None,
               arrivals: Callable[[], MocapArrivals | None] | None = None) -> Fleet:
@@ -356,6 +374,12 @@ class BagRecorder:
             raise BagError(f"{self._path}: mocap_poll_s must be >= 0 s, got {mocap_poll_s}")
         self._watching = True
         return WatchedFleet(fleet, self, mocap_poll_s, arrivals)
+
+    def watches(self, fleet: Fleet) -> bool:
+        """Whether ``fleet`` is one :meth:`watch` made: it records the poses read from it."""
+        from hil.record.watch import WatchedFleet
+
+        return isinstance(fleet, WatchedFleet) and fleet.recorder is self
 
     def note_fleet_events(self, events: Sequence[SafetyEvent]) -> None:
         """The events the watched fleet's ``events()`` just returned (recorded with source "fleet")."""
@@ -421,8 +445,17 @@ class BagRecorder:
     # --- internals ----------------------------------------------------------------------------
     def _do(self, write: Callable[..., Any], *args: Any) -> None:
         """Queue ``write(*args)`` on the open bag (:meth:`hil.record.writer.BagWriter.add`:
-        its arguments must not change afterwards); signals wait until it is done. A failure (a
-        full disk, ...) closes the bag with outcome "exception" and raises :class:`BagError`."""
+        its arguments must not change afterwards)."""
+        self._hand(False, write, args)
+
+    def _tick(self, write: Callable[..., Any], *args: Any) -> None:
+        """``write(*args, seq)`` now: an encoder method that queues arrays
+        (:meth:`hil.record.writer.BagWriter.tick`; they must not change afterwards)."""
+        self._hand(True, write, args)
+
+    def _hand(self, now: bool, write: Callable[..., Any], args: tuple) -> None:
+        """Hand a record to the open bag; signals wait until it is done. A failure (a full
+        disk, ...) closes the bag with outcome "exception" and raises :class:`BagError`."""
         guard = self._guard
         with self._lock:
             if self._closed:
@@ -431,7 +464,7 @@ class BagRecorder:
                 self._fail(self._bag.error)
             guard.busy += 1
             try:
-                self._bag.add(write, *args)
+                (self._bag.tick if now else self._bag.add)(write, args)
             except Exception as err:
                 self._fail(err)
             finally:
@@ -470,7 +503,7 @@ class BagRecorder:
         if name not in self._index:
             raise BagError(f"{self._path}: unknown vehicle {name!r}; the bag records {list(self._names)}")
 
-    def _labels(self, labels: tuple[str, ...], what: str) -> list[int]:
+    def _labels(self, labels: tuple[str, ...], what: str) -> tuple[int, ...]:
         """The vehicle indices of ``labels`` (cached per labels)."""
         idx = self._label_idx.get(labels)
         if idx is None:
@@ -478,7 +511,7 @@ class BagRecorder:
             if unknown:
                 raise BagError(f"{self._path}: {what} of unknown vehicles {unknown}; "
                                f"the bag records {list(self._names)}")
-            idx = self._label_idx[labels] = [self._index[n] for n in labels]
+            idx = self._label_idx[labels] = tuple(self._index[n] for n in labels)
         return idx
 
     def _ns(self, t: float, what: str = "time") -> int:

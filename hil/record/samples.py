@@ -1,22 +1,24 @@
 """Which motion-capture samples a bag still needs, and the numbers a bag holds exactly.
 
-:class:`MocapSelection` remembers, per vehicle, the newest sample on its ``/vicon/`` topic and
-on ``/tf``, and turns a snapshot (or explicit samples) into the rows still to write, with their
-times in integer bag ns. :func:`on_ns_grid` rounds fleet-clock times to the ns, the floats a
-bag gives back exactly.
+A recorder queues what it is given as :class:`MocapBlock` s (a snapshot the run read, a
+backend's arrivals, explicit samples), each copied and nothing more; :class:`MocapSelection`
+remembers, per vehicle, the newest sample on its ``/vicon/`` topic and on ``/tf``, and picks
+from a whole batch of blocks at once, with numpy, the samples still to write: the same ones as
+picking block by block, in order (a sample is new when it was captured after every earlier one
+of its vehicle). :func:`on_ns_grid` rounds fleet-clock times to the ns, the floats a bag gives
+back exactly.
 """
 
 from __future__ import annotations
 
-import math
-from typing import Any, Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from hil.interface import MocapArrivals, PoseSnapshot
-from hil.record.contents import BagError, MocapSamples
+from hil.record.contents import BagError
 
-__all__ = ["MocapSelection", "as_array", "as_rows", "on_ns_grid"]
+__all__ = ["MocapBlock", "MocapSelection", "Picked", "as_array", "on_ns_grid", "record_highs", "to_ns"]
 
 
 def on_ns_grid(t: Any) -> np.ndarray:
@@ -24,12 +26,9 @@ def on_ns_grid(t: Any) -> np.ndarray:
     return np.round(np.asarray(t, dtype=float) * 1e9) / 1e9
 
 
-def as_rows(x: Any, n: int, k: int) -> list[list[float]]:
-    """``x`` as ``n`` rows of ``k`` floats (lists: what the encoder reads fastest)."""
-    try:
-        return np.asarray(x, dtype=float).reshape(n, k).tolist()
-    except ValueError as err:
-        raise BagError(f"expected {n} x {k} values, got shape {np.shape(x)}") from err
+def to_ns(t: np.ndarray, origin: int) -> np.ndarray:
+    """Finite times ``t`` (s, fleet clock) as int64 bag ns: ``origin + round(t * 1e9)``."""
+    return np.rint(t * 1e9).astype(np.int64) + origin
 
 
 def as_array(x: Any, n: int, k: int) -> np.ndarray:
@@ -40,82 +39,124 @@ def as_array(x: Any, n: int, k: int) -> np.ndarray:
         raise BagError(f"expected {n} x {k} values, got shape {np.shape(x)}") from err
 
 
+@dataclass(frozen=True, eq=False)
+class MocapBlock:
+    """Motion-capture samples as a recorder was given them (its own copies): ``vehicle`` (K,)
+    the bag's vehicle rows, ``capture_times`` and ``arrival_times`` (K,) s on the fleet clock,
+    ``valid`` (K,) which to consider, ``positions`` (K, 3) m, ``quaternions`` (K, 4) xyzw.
+    ``tf_ns``: the bag ns the run saw them at (their ``/tf``), None for ``/vicon/`` only;
+    ``force``: written as they are, new or not."""
+
+    vehicle: np.ndarray
+    capture_times: np.ndarray
+    arrival_times: np.ndarray
+    valid: np.ndarray
+    positions: np.ndarray
+    quaternions: np.ndarray
+    tf_ns: int | None = None
+    force: bool = False
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        return (self.vehicle, self.capture_times, self.arrival_times, self.valid, self.positions, self.quaternions)
+
+
+@dataclass(frozen=True, eq=False)
+class Picked:
+    """The samples of a batch of blocks to write. ``/vicon/``: ``vehicle``, ``capture_ns``,
+    ``arrival_ns``, ``seq`` (K,), ``positions`` (K, 3), ``quaternions`` (K, 4). ``/tf``: one
+    message per entry of ``tf``: (seq, log ns, rows (k,) into ``tf_rows``), where ``tf_rows``
+    holds (vehicle, capture_ns, positions, quaternions) of every sample going on ``/tf``."""
+
+    vehicle: np.ndarray
+    capture_ns: np.ndarray
+    arrival_ns: np.ndarray
+    seq: np.ndarray
+    positions: np.ndarray
+    quaternions: np.ndarray
+    tf: list[tuple[int, int, np.ndarray]]
+    tf_rows: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def record_highs(vehicle: np.ndarray, ns: np.ndarray, last: np.ndarray) -> np.ndarray:
+    """Which samples are newer than every earlier sample of their vehicle, in order, and than
+    ``last[vehicle]``: the samples a latest-pose view keeps (bool (K,))."""
+    if len(vehicle) < 2:
+        return ns > last[vehicle]
+    order = np.argsort(vehicle, kind="stable")
+    v, t = vehicle[order], ns[order]
+    start = np.empty(len(v), dtype=bool)
+    start[0] = True
+    np.not_equal(v[1:], v[:-1], out=start[1:])
+    base, span = int(t.min()), int(t.max()) - int(t.min()) + 1
+    segment = np.cumsum(start) - 1
+    if span * (int(segment[-1]) + 1) >= 2**62:  # times too far apart to key in one int64: in order
+        keep = np.zeros(len(v), dtype=bool)
+        high = dict.fromkeys(v.tolist(), None)
+        for i, (vi, ti) in enumerate(zip(v.tolist(), t.tolist())):
+            lim = high[vi] if high[vi] is not None else int(last[vi])
+            keep[i] = ti > lim
+            high[vi] = max(lim, ti)
+    else:
+        run = np.maximum.accumulate(segment * span + (t - base))  # running max within each vehicle
+        before = np.empty(len(v), dtype=np.int64)
+        before[1:] = run[:-1] - segment[1:] * span + base
+        prior = np.maximum(last[v], np.where(start, np.iinfo(np.int64).min, before))
+        keep = t > prior
+    out = np.empty(len(v), dtype=bool)
+    out[order] = keep
+    return out
+
+
 class MocapSelection:
     """The samples of ``n`` vehicles already written, bag time origin ``origin`` ns."""
 
     def __init__(self, n: int, origin: int, where: str) -> None:
         self.origin = origin
         self.where = where  # names the bag in errors
-        self.vicon_ns = [-1] * n  # per vehicle: the newest sample on /vicon/
-        self.tf_ns = [-1] * n  # and on /tf
-        self._last_key: dict[tuple, bytes] = {}
+        self.vicon_ns = np.full(n, -1, dtype=np.int64)  # per vehicle: the newest sample on /vicon/
+        self.tf_ns = np.full(n, -1, dtype=np.int64)  # and on /tf
 
-    def select(self, idx: Sequence[int], data: PoseSnapshot | MocapSamples, rows: Any, seen: bool
-               ) -> tuple[list[tuple], list[tuple]] | None:
-        """The rows of ``data`` (vehicles ``idx``) to write: ``(vehicle, capture ns, arrival ns,
-        p, q)`` for ``/vicon/`` and ``(vehicle, capture ns, p, q)`` for ``/tf`` (only when
-        ``seen``); None when nothing is new. MocapSamples are taken as they are."""
-        m = len(idx)
-        force = isinstance(data, MocapSamples)
-        caps = np.asarray(data.capture_times, dtype=float)
-        if force:
-            valid, cand = [True] * m, range(m)
-        else:
-            key, slot = caps.tobytes(), (tuple(idx), seen, None if rows is None else tuple(np.ravel(rows).tolist()))
-            if key == self._last_key.get(slot):
-                return None  # the same samples as the last snapshot (the common case when polled often)
-            valid = np.asarray(data.valid, dtype=bool).reshape(-1).tolist()
-            self._last_key[slot] = key
-            cand = range(m) if rows is None else np.asarray(rows, dtype=np.int64).reshape(-1).tolist()
-        arrs = np.asarray(data.arrival_times, dtype=float).reshape(-1).tolist()
-        caps = caps.reshape(-1).tolist()
-        if not (len(valid) == len(caps) == len(arrs) == m):
-            raise BagError(f"{self.where}: {m} names for motion capture of {len(caps)} rows")
-        pos, quat = as_rows(data.positions, m, 3), as_rows(data.quaternions, m, 4)
-        origin, isfinite, last, last_tf = self.origin, math.isfinite, self.vicon_ns, self.tf_ns
-        new, tf = [], []
-        for i in cand:
-            c = caps[i]
-            if not (valid[i] and isfinite(c)):
-                if force:
-                    raise BagError(f"{self.where}: capture times must be finite, got {c}")
-                continue
-            j, ns = idx[i], origin + round(c * 1e9)
-            if force or ns > last[j]:
-                a = arrs[i]
-                if not isfinite(a):
-                    raise BagError(f"{self.where}: arrival times must be finite, got {a}")
-                arr = origin + round(a * 1e9)
-                if ns < 0 or arr < 0:
-                    raise BagError(f"{self.where}: mocap times {c}, {a} s are before the bag's time origin")
-                new.append((j, ns, arr, pos[i], quat[i]))
-            if force or (seen and ns > last_tf[j]):
-                tf.append((j, ns, pos[i], quat[i]))
-        return (new, tf) if (new or tf) else None
+    def pick(self, blocks: list[tuple[int, MocapBlock]]) -> Picked:
+        """The samples to write of ``blocks`` ((first sequence number, block), in the order they
+        were recorded; a block's samples take the numbers from there on, its ``/tf`` the next),
+        marked written. Raises BagError for a sample to write whose times are not finite or
+        before the bag's time origin."""
+        cat = np.concatenate
+        veh = cat([b.vehicle for _, b in blocks])
+        caps = cat([b.capture_times for _, b in blocks])
+        ok = cat([b.valid for _, b in blocks]) & np.isfinite(caps)
+        force = np.repeat([b.force for _, b in blocks], [len(b.vehicle) for _, b in blocks])
+        has_tf = np.repeat([b.tf_ns is not None for _, b in blocks], [len(b.vehicle) for _, b in blocks])
+        seq = cat([np.arange(s, s + len(b.vehicle)) for s, b in blocks])
+        ns = to_ns(np.where(ok, caps, 0.0), self.origin)
+        new = self._newest(ok, force, veh, ns, self.vicon_ns)
+        arrs = cat([b.arrival_times for _, b in blocks])[new]
+        if not np.isfinite(arrs).all():
+            raise BagError(f"{self.where}: motion-capture arrival times must be finite, got {arrs}")
+        arr_ns = to_ns(arrs, self.origin)
+        tf = self._newest(ok & has_tf, force, veh, ns, self.tf_ns)
+        if (ns[new | tf] < 0).any() or (arr_ns < 0).any():
+            raise BagError(f"{self.where}: motion-capture times {caps[new | tf]} s, arrivals {arrs} s: "
+                           "before the bag's time origin")
+        pos = cat([b.positions for _, b in blocks])
+        quat = cat([b.quaternions for _, b in blocks])
+        at = np.flatnonzero(tf)
+        tf_rows = (veh[at], ns[at], pos[at], quat[at])
+        messages = []
+        lo = 0
+        counts = np.add.reduceat(tf.astype(np.int64), np.cumsum([0] + [len(b.vehicle) for _, b in blocks[:-1]])).tolist()
+        for (s, b), k in zip(blocks, counts):
+            if b.tf_ns is not None and k:
+                messages.append((s + len(b.vehicle), b.tf_ns, np.arange(lo, lo + k)))
+            lo += k
+        return Picked(veh[new], ns[new], arr_ns, seq[new], pos[new], quat[new], messages, tf_rows)
 
-    def arrivals(self, a: MocapArrivals) -> list[tuple] | None:
-        """The rows of ``a`` (vehicle rows of this bag's names) to write on ``/vicon/``, as
-        :meth:`select` gives them: each sample captured after the newest one of its vehicle
-        already written (one captured earlier but arriving later is what the ground station's
-        latest-pose view drops too, so a replay sees the same); None when nothing is new."""
-        caps = a.capture_times.tolist()
-        arrs = a.arrival_times.tolist()
-        pos, quat = a.positions.tolist(), a.quaternions.tolist()
-        origin, isfinite, last = self.origin, math.isfinite, dict(enumerate(self.vicon_ns))
-        new = []
-        for i, j in enumerate(a.vehicle.tolist()):
-            c, arr = caps[i], arrs[i]
-            if not (isfinite(c) and isfinite(arr)):
-                raise BagError(f"{self.where}: motion-capture times must be finite, got {c}, {arr}")
-            ns = origin + round(c * 1e9)
-            if ns > last[j]:
-                last[j] = ns
-                new.append((j, ns, origin + round(arr * 1e9), pos[i], quat[i]))
-        return new or None
-
-    def written(self, new: Sequence[tuple], tf: Sequence[tuple]) -> None:
-        """Remember what :meth:`select` returned as written."""
-        for marks, rs in ((self.vicon_ns, new), (self.tf_ns, tf)):
-            for r in rs:
-                if r[1] > marks[r[0]]:
-                    marks[r[0]] = r[1]
+    @staticmethod
+    def _newest(cand: np.ndarray, force: np.ndarray, veh: np.ndarray, ns: np.ndarray, marks: np.ndarray) -> np.ndarray:
+        """Of the candidates, the forced ones and those newer than all before (``marks`` updated)."""
+        keep = np.zeros(len(cand), dtype=bool)
+        at = np.flatnonzero(cand)
+        if len(at):
+            keep[at] = force[at] | record_highs(veh[at], ns[at], marks)
+            np.maximum.at(marks, veh[at], ns[at])
+        return keep

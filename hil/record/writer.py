@@ -37,13 +37,14 @@ from rosbags.rosbag2.enums import CompressionFormat, CompressionMode, StoragePlu
 
 from hil.record import messages as M
 from hil.record.encode import Encoder
+from hil.record.samples import MocapSelection
 from hil.record.scene import Scene, scene_markers, targets_of_bins
 
 __all__ = ["BATCH", "BagWriter", "WriterConfig"]
 
 log = logging.getLogger(__name__)
 
-BATCH = 256  # records queued before they are written (about 500 messages; 1024 measured slower in C)
+BATCH = 512  # records before the queue is written (about 1,500 messages in C)
 
 
 @dataclass(frozen=True)
@@ -51,7 +52,7 @@ class WriterConfig:
     """What opening a bag needs: its ``path`` (must not exist), the vehicles, whether truth
     topics are declared (``simulated``), the ``.msg`` definitions, ``custom`` key-values for
     ``metadata.yaml``, the ``/run/info`` fields and their stamp ``info_ns``, the flush interval
-    (s, wall time) and the scene drawn on ``/scene``."""
+    (s, wall time), the scene drawn on ``/scene`` and the bag's time origin."""
 
     path: Path
     names: tuple[str, ...]
@@ -62,6 +63,7 @@ class WriterConfig:
     info_ns: int
     flush_interval_s: float
     scene: Scene | None = None
+    origin_ns: int = 0  # bag ns of fleet-clock t = 0
 
 
 class BagWriter:
@@ -72,7 +74,8 @@ class BagWriter:
         self.lock = lock
         self.store = M.make_typestore(cfg.defs)
         self._flushed = 0  # messages written when the last flush was made
-        self._queue: list[tuple[Callable[..., None], tuple]] = []
+        self._queue: list[tuple[int, Callable[..., None], tuple]] = []  # (sequence base, write, args)
+        self._records = 0  # records since the queue was last written
         self.error: Exception | None = None  # what the flusher thread failed with
         self.flush_due = False  # set by the flusher thread: the next record flushes
         self._synced = True  # the file was fsync'ed since the last flush
@@ -89,7 +92,8 @@ class BagWriter:
             for topic, msgtype in M.topics_of(cfg.names, cfg.simulated):
                 msgdef, rihs = M.full_msgdef(self.store, msgtype, cfg.defs.get(msgtype))
                 self.conns[topic] = self.writer.add_connection(topic, msgtype, msgdef=msgdef, rihs01=rihs)
-            self.enc = Encoder(self.store, cfg.names, self.conns, self.writer.write)
+            self.enc = Encoder(self.store, cfg.names, self.conns, self.writer.write,
+                               MocapSelection(len(cfg.names), cfg.origin_ns, str(cfg.path)))
             self.scene = cfg.scene
             self.targets = None if cfg.scene is None else cfg.scene.goals
             self.enc.run_info(cfg.info_ns, cfg.info)
@@ -107,20 +111,34 @@ class BagWriter:
         self.drain()
         return self.enc.count
 
-    def add(self, write: Callable[..., None], *args: Any) -> None:
-        """Queue the record ``write(*args)`` (call under ``lock``); ``BATCH`` queued are written."""
-        self._queue.append((write, args))
+    def add(self, write: Callable[..., None], args: tuple) -> None:
+        """Queue the record ``write(*args)``, made when the queue is written (call under
+        ``lock``); ``BATCH`` records are written at a time."""
+        self._queue.append((self.enc.reserve(), write, args))
+        self._recorded()
+
+    def tick(self, write: Callable[..., None], args: tuple) -> None:
+        """The tick record ``write(*args, seq)`` (an :class:`Encoder` method that only queues
+        arrays: :mod:`hil.record.batches`), made now (call under ``lock``)."""
+        write(*args, self.enc.reserve())
+        self._recorded()
+
+    def _recorded(self) -> None:
+        self._records += 1
         if self.flush_due:
             self.flush(sync=False)
-        elif len(self._queue) >= BATCH:
+        elif self._records >= BATCH:
             self.drain()
 
     def drain(self) -> None:
         """Write every queued record (call under ``lock``)."""
         queue, self._queue = self._queue, []
-        for write, args in queue:
+        enc = self.enc
+        for seq, write, args in queue:
+            enc.resume(seq)
             write(*args)
-        self.enc.emit()
+        self._records = 0
+        enc.emit()
 
     def write_scene(self, ns: int) -> None:
         """The scene with the current targets on ``/scene`` (nothing without a scene)."""
@@ -180,7 +198,7 @@ class BagWriter:
                 log.exception("bag %s: flush failed", self.cfg.path)
                 self.error = err
                 return
-            if self._queue or self.enc.count != self._flushed:
+            if self._records or self.enc.count != self._flushed:
                 self.flush_due = True
 
     def close(self, outcome: str, detail: str, ns: int | None) -> None:
@@ -191,6 +209,7 @@ class BagWriter:
             self.drain()
             last = max(self.enc.last_ns, self.cfg.info_ns)
             end = max(last, ns) if ns is not None else last
+            self.enc.resume(self.enc.reserve())
             self.enc.run_end(end, outcome, detail)
             self.enc.emit()
         finally:

@@ -55,6 +55,8 @@ class _Run:
         self.clock = fleet.clock
         self.truth = truth
         self.rec = recorder
+        # the poses the run reads go on /tf: recorded here unless the fleet is the recorder's watch
+        self.record_reads = recorder is not None and not recorder.watches(fleet)
         self.frame_hook = frame_hook
         self.progress = progress
         self.stop = stop
@@ -92,7 +94,7 @@ class _Run:
     def _read(self) -> None:
         snap = self.fleet.poses()
         rows = self.mocap.update(snap.positions, snap.capture_times, snap.valid)
-        if self.rec is not None and len(rows):
+        if self.record_reads and len(rows):
             self.rec.record_mocap(snap)
         for ev in self.fleet.events():
             self._event(ev)
