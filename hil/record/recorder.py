@@ -28,6 +28,7 @@ import os
 import re
 import threading
 import time
+import weakref
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
@@ -123,6 +124,7 @@ class BagRecorder:
         self._closed = False
         self._last_snapshot: dict[tuple, bytes] = {}  # per kind of snapshot: the capture times of the last
         self._watching = False
+        self._watched: "weakref.WeakSet[Fleet]" = weakref.WeakSet()  # the fleets watch() made
         self._fleet_events: dict[int, SafetyEvent] = {}
         version = metadata.project_version() if project_version is None else project_version
         t0 = float(start_time) if start_time is not None else (clock.now() if clock is not None else 0.0)
@@ -373,13 +375,13 @@ class BagRecorder:
         if not (mocap_poll_s >= 0 and math.isfinite(mocap_poll_s)):
             raise BagError(f"{self._path}: mocap_poll_s must be >= 0 s, got {mocap_poll_s}")
         self._watching = True
-        return WatchedFleet(fleet, self, mocap_poll_s, arrivals)
+        watched = WatchedFleet(fleet, self, mocap_poll_s, arrivals)
+        self._watched.add(watched)
+        return watched
 
     def watches(self, fleet: Fleet) -> bool:
         """Whether ``fleet`` is one :meth:`watch` made: it records the poses read from it."""
-        from hil.record.watch import WatchedFleet
-
-        return isinstance(fleet, WatchedFleet) and fleet.recorder is self
+        return fleet in self._watched
 
     def note_fleet_events(self, events: Sequence[SafetyEvent]) -> None:
         """The events the watched fleet's ``events()`` just returned (recorded with source "fleet")."""

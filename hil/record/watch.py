@@ -67,10 +67,6 @@ class WatchedFleet(FleetProxy):
             self._snapshot(seen=False, s=s)
 
     @property
-    def recorder(self) -> BagRecorder:
-        return self._rec
-
-    @property
     def clock(self) -> Clock:
         return self._clock
 
