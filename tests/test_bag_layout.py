@@ -83,8 +83,8 @@ def test_mocap_messages_equal_serialize_cdr(samples, rounds):
         cols = list(zip(*samples))
         k = len(samples)
         seen = max(round(c * 1e9) for c in cols[1])
-        enc.mocap(MocapBlock(np.array(cols[0]), np.array(cols[1]), np.array(cols[2]), np.ones(k, dtype=bool),
-                             np.array(cols[3]), np.array(cols[4]), tf_ns=seen, force=True))
+        enc.ticks.mocap(enc.reserve(), MocapBlock(np.array(cols[0]), np.array(cols[1]), np.array(cols[2]), np.ones(k, dtype=bool),
+                                                       np.array(cols[3]), np.array(cols[4]), tf_ns=seen, force=True))
         want += [(f"/vicon/{NAMES[i]}/{NAMES[i]}", round(a * 1e9),
                   _ser(_tf(round(c * 1e9), f"vicon/{NAMES[i]}/{NAMES[i]}", p, q), M.T_TF)) for i, c, a, p, q in samples]
         want.append(("/tf", seen, _ser(TY[M.T_TFMSG](transforms=[_tf(round(c * 1e9), NAMES[i], p, q)
@@ -106,7 +106,7 @@ def test_truth_messages_equal_serialize_cdr(ns, rows, rounds):
     v, w = body[:, :, 0], body[:, :, 1]
     want = []
     for _ in range(rounds):
-        enc.truth(ns, (0, 1, 2), np.concatenate((p, q, world), axis=1), True)
+        enc.ticks.truth(enc.reserve(), ns, (0, 1, 2), p, q, world[:, 0:3], world[:, 3:6])
         for i, n in enumerate(NAMES):
             cov = np.zeros(36)
             pose = TY["geometry_msgs/msg/PoseWithCovariance"](
@@ -133,7 +133,7 @@ def test_setpoint_messages_equal_serialize_cdr(ns, vals, sent, rounds):
     arr = np.array(vals)
     want = []
     for _ in range(rounds):
-        enc.setpoints(ns, (0, 1, 2), arr, np.array(sent))
+        enc.ticks.setpoints(enc.reserve(), ns, (0, 1, 2), arr, np.array(sent))
         idx = [i for i in range(3) if sent[i]]
         zero = [0.0, 0.0, 0.0]
         point = TY["trajectory_msgs/msg/MultiDOFJointTrajectoryPoint"](

@@ -22,7 +22,6 @@ __all__ = ["NS", "SUB", "Part", "TickQueue", "to_body"]
 
 NS = 10**9
 SUB = 1 << 24  # sequence numbers per record: a record's messages are numbered from record * SUB on
-TRUTH_COLUMNS = 13  # a truth row: position (3) m, quaternion (4) xyzw, velocity (3) m/s, angular velocity (3) rad/s
 
 
 def to_body(q: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -99,15 +98,23 @@ class TickQueue:
         logged then (the sequence number after the samples')."""
         self._mocap.append((seq0, block))
 
-    def truth(self, seq0: int, ns: int, idx: tuple[int, ...], rows: np.ndarray, twists: bool) -> None:
-        """Ground truth of vehicles ``idx`` at ``ns``: ``rows`` (n, 13) in the world frame (see
-        TRUTH_COLUMNS; NaN: not known), ``twists`` whether velocities were given: an Odometry
-        per vehicle (sequence numbers from ``seq0`` on), then one ``/tf``."""
-        self._truth.setdefault((idx, twists), []).append((seq0, ns, rows))
+    def truth(self, seq0: int, ns: int, idx: tuple[int, ...], p: np.ndarray, q: np.ndarray | None,
+              v: np.ndarray | None, w: np.ndarray | None) -> None:
+        """Ground truth of vehicles ``idx`` at ``ns``, world frame: positions ``p`` (n, 3) m,
+        quaternions ``q`` (n, 4) xyzw, velocities ``v`` (n, 3) m/s, angular velocities ``w``
+        (n, 3) rad/s (None: not known): an Odometry per vehicle (sequence numbers from ``seq0``
+        on), then one ``/tf``. Poses with a finite position and quaternion go on ``/tf`` as
+        ``truth/<name>``; a ``/truth/<name>/odom`` (its twist in the body frame, the Odometry's
+        child frame as ROS has it) is written when a velocity was given (or the pose is not
+        finite: nothing is lost), so a pose is not written twice."""
+        self._truth.setdefault((idx, q is not None, v is not None, w is not None), []).append((seq0, ns, p, q, v, w))
 
-    def setpoints(self, seq: int, ns: int, idx: tuple[int, ...], rows: np.ndarray) -> None:
-        """The setpoints sent at ``ns`` to vehicles ``idx``: ``rows`` (m, 10) position, velocity,
-        acceleration, yaw (rad)."""
+    def setpoints(self, seq: int, ns: int, idx: tuple[int, ...], rows: np.ndarray, sent: np.ndarray | None) -> None:
+        """The setpoints sent at ``ns`` to vehicles ``idx``: ``rows`` (n, 10) position, velocity,
+        acceleration, yaw (rad); ``sent`` (n,) bool the rows sent (None: all). One
+        ``/setpoints`` with one joint per vehicle sent."""
+        if sent is not None and not sent.all():
+            idx, rows = tuple(i for i, k in zip(idx, sent.tolist()) if k), rows[sent]
         self._sp.setdefault(idx, []).append((seq, ns, rows))
 
     # --- rows ---------------------------------------------------------------------------------
@@ -159,19 +166,20 @@ class TickQueue:
             out.append(Part((kind, i), self._conns[kind][i], seq[at], ns[at], rows[at]))
 
     def _truth_parts(self, out: list[Part]) -> None:
-        for (idx, twists), blocks in self._truth.items():
+        for (idx, *given), blocks in self._truth.items():
             n, b = len(idx), len(blocks)
-            seq0 = np.array([s for s, _, _ in blocks])
-            ns = np.array([t for _, t, _ in blocks])
-            x = np.stack([r for _, _, r in blocks])  # (B, n, 13)
-            p, q = x[:, :, 0:3], x[:, :, 3:7]
-            pose_ok = np.isfinite(x[:, :, 0:7]).all(axis=2)
+            seq0 = np.array([x[0] for x in blocks])
+            ns = np.array([x[1] for x in blocks])
+            p = np.stack([x[2] for x in blocks])  # (B, n, 3)
+            q, v, w = (np.stack([x[k] for x in blocks]) if has else np.full((b, n, 4 if k == 3 else 3), np.nan)
+                       for k, has in zip((3, 4, 5), given))
+            twists = given[1] or given[2]
+            pose_ok = np.isfinite(p).all(axis=2) & np.isfinite(q).all(axis=2)
             if twists:
-                vw = to_body(q.reshape(-1, 4), np.stack((x[:, :, 7:10], x[:, :, 10:13]), axis=3).reshape(-1, 3, 2))
-                vw = vw.reshape(b, n, 3, 2)
+                vw = to_body(q.reshape(-1, 4), np.stack((v, w), axis=3).reshape(-1, 3, 2)).reshape(b, n, 3, 2)
                 vel, ang = vw[:, :, :, 0], vw[:, :, :, 1]
             else:
-                vel = ang = np.full((b, n, 3), np.nan)
+                vel = ang = v
             odom = np.ones((b, n), dtype=bool) if twists else ~pose_ok
             st = np.broadcast_to(stamps(ns)[:, None, :], (b, n, 2))
             rows = np.concatenate((st, p, q, vel, ang), axis=2)  # (B, n, 15)

@@ -24,7 +24,7 @@ from hil.record import messages as M
 from hil.record.contents import NORMAL_EVENT_KINDS
 from hil.record.batches import NS, SUB, TickQueue
 from hil.record.layout import Layout, Plain, layout_of
-from hil.record.samples import MocapBlock, MocapSelection
+from hil.record.samples import MocapSelection
 
 __all__ = ["Encoder"]
 
@@ -83,8 +83,8 @@ class Encoder:
         self.tf_conn = conns[M.TOPIC_TF]
         self.plan_points: list[list] = [[] for _ in names]  # per vehicle: (pose, point) pairs, grown as needed
         self.selection = selection or MocapSelection(len(names), 0, "bag")  # what motion capture is new
-        self._ticks = TickQueue(self.vicon_conns, self.odom_conns, self.tf_conn, self.setpoints_conn, len(names),
-                                self.selection)
+        self.ticks = TickQueue(self.vicon_conns, self.odom_conns, self.tf_conn, self.setpoints_conn, len(names),
+                               self.selection)  # the tick messages, queued as arrays
         self._records = 0  # records so far: a record's messages have sequence numbers from record * SUB on
         self._seq = self.reserve()  # the sequence number of the next message put: the order of the bag
         self._plain: list[tuple[int, Any, int, Any]] = []  # (seq, connection, ns, CDR bytes)
@@ -99,7 +99,7 @@ class Encoder:
     def emit(self) -> None:
         """Serialize every queued tick message (a layout at a time) and write every queued
         message, in the order they were recorded."""
-        parts = self._ticks.parts() if self._ticks else []
+        parts = self.ticks.parts() if self.ticks else []
         if not parts and not self._plain:
             return
         seqs, conns, times, datas = [], [], [], []
@@ -213,32 +213,7 @@ class Encoder:
         lin = acc.linear
         lin.x, lin.y, lin.z = a
 
-    # --- what a run records -------------------------------------------------------------------
-    def mocap(self, block: MocapBlock, seq: int | None = None) -> None:
-        """Motion-capture samples (:class:`hil.record.samples.MocapBlock`): each new one on its
-        vicon_bridge topic, stamped with its capture time and logged at its arrival; with the
-        block's ``tf_ns``, the new ones in one ``/tf`` (``world`` to ``<name>``) logged then.
-        ``seq``: the record's first sequence number (:meth:`reserve`; default a new one)."""
-        self._ticks.mocap(self.reserve() if seq is None else seq, block)
-
-    def setpoints(self, ns: int, idx: Sequence[int], vals: np.ndarray, sent: np.ndarray | None,
-                  seq: int | None = None) -> None:
-        """The setpoints sent at ``ns`` to vehicles ``idx``: ``vals`` (N, 10) rows of position,
-        velocity, acceleration and yaw; ``sent`` (N,) bool: the rows sent (None: all). One
-        ``/setpoints`` with one joint per vehicle sent."""
-        if sent is not None and not sent.all():
-            idx, vals = tuple(i for i, k in zip(idx, sent.tolist()) if k), vals[sent]
-        self._ticks.setpoints(self.reserve() if seq is None else seq, ns, tuple(idx), vals)
-
-    def truth(self, ns: int, idx: tuple[int, ...], rows: np.ndarray, twists: bool, seq: int | None = None) -> None:
-        """Ground truth of vehicles ``idx``: ``rows`` (N, 13) position m, quaternion xyzw,
-        velocity m/s and angular velocity rad/s, world frame (NaN: not known); ``twists``: a
-        velocity was given. Poses with a finite position and quaternion go on ``/tf`` as
-        ``truth/<name>``; a ``/truth/<name>/odom`` (its twist in the body frame, the Odometry's
-        child frame as ROS has it) is written when a velocity was given (or the pose is not
-        finite: nothing is lost), so a pose is not written twice."""
-        self._ticks.truth(self.reserve() if seq is None else seq, ns, idx, rows, twists)
-
+    # --- what a run records (the tick messages: ``ticks``) ------------------------------------
     def plan(self, ns: int, i: int, times_ns: Sequence[int], p: Sequence[Sequence[float]],
              v: Sequence[Sequence[float]], a: Sequence[Sequence[float]]) -> None:
         """A plan of vehicle ``i`` made at ``ns``: ``/<name>/plan`` (``nav_msgs/Path``, poses

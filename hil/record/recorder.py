@@ -49,7 +49,6 @@ log = logging.getLogger(__name__)
 
 _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 _WALL_POLL_S = 0.005  # motion capture polled on a wall clock (s)
-_TAP_POLL_S = 0.1  # a backend's arrivals tap drained every 0.1 s of the clock's sleeps (s)
 _OPEN: "set[BagRecorder]" = set()  # kept alive until closed, so the exit hook closes them
 
 
@@ -139,6 +138,7 @@ class BagRecorder:
         except Exception as err:
             raise BagError(f"cannot create bag {self._path}: {type(err).__name__}: {err}") from err
         self._enc = self._bag.enc
+        self._ticks = self._enc.ticks
         self._final_count = 0
         _OPEN.add(self)
         if handle_signals:
@@ -177,10 +177,11 @@ class BagRecorder:
           ``rows`` (indices) limits it to those rows;
         - ``record_mocap(MocapSamples(...))``: every row as given.
 
-        Each sample goes to its ``/vicon/`` topic at its arrival time and, the first time the
-        run sees it, with the others it sees then to ``/tf`` at the clock's time now.
-        ``seen=False`` is a background poll (:meth:`watch`): the run does not see these yet.
-        Which samples are new is worked out when the queue is written, for many records at
+        Each sample goes to its ``/vicon/`` topic at its arrival time (from the backend's
+        arrivals tap instead, when :meth:`watch` was given one: it has every sample) and, the
+        first time the run sees it, with the others it sees then to ``/tf`` at the clock's time
+        now. ``seen=False`` is a background poll (:meth:`watch`): the run does not see these
+        yet. Which samples are new is worked out when the queue is written, for many records at
         once (:mod:`hil.record.samples`)."""
         force = isinstance(data, MocapSamples)
         if force:
@@ -193,17 +194,18 @@ class BagRecorder:
             raise TypeError("record_mocap takes a PoseSnapshot, MocapSamples, or (names, snapshot, rows)")
         idx = self._all if labels == self._names else np.array(self._labels(labels, "mocap"), dtype=np.int64)
         m = len(idx)
-        caps = np.array(data.capture_times, dtype=float).reshape(-1)
+        caps = np.array(data.capture_times, dtype=float)  # copies: written later
         if not force:
             key, slot = caps.tobytes(), (labels, seen, None if rows is None else np.asarray(rows).tobytes())
             if key == self._last_snapshot.get(slot):
                 return  # the same samples as the last snapshot (the common case when polled often)
             self._last_snapshot[slot] = key
         try:
+            caps = caps.reshape(m)
             arrs = np.array(data.arrival_times, dtype=float).reshape(m)
             valid = np.ones(m, dtype=bool) if force else np.array(data.valid, dtype=bool).reshape(m)
-            block = MocapBlock(idx, caps.reshape(m), arrs, valid, np.array(data.positions, dtype=float).reshape(m, 3),
-                               np.array(data.quaternions, dtype=float).reshape(m, 4))
+            pos = np.array(data.positions, dtype=float).reshape(m, 3)
+            quat = np.array(data.quaternions, dtype=float).reshape(m, 4)
         except ValueError as err:
             raise BagError(f"{self._path}: motion capture of {m} vehicles: {err}") from err
         if force and not (np.isfinite(caps).all() and np.isfinite(arrs).all()):
@@ -212,28 +214,15 @@ class BagRecorder:
             picked = np.zeros(m, dtype=bool)
             picked[np.asarray(rows, dtype=np.int64).reshape(-1)] = True
             valid &= picked
+        tf_ns = None
         if seen or force:
             if self._clock is not None:
                 tf_ns = self._ns(self._clock.now())
             else:  # no clock: when the newest of them was captured
                 tf_ns = self._ns(float(np.max(caps[valid & np.isfinite(caps)], initial=0.0)))
-            block = MocapBlock(*block.arrays(), tf_ns, force)
         if m:
-            self._tick(self._enc.mocap, block)
-
-    def record_arrivals(self, arrivals: MocapArrivals) -> None:
-        """Record the samples a backend's tap saw arrive (:class:`hil.interface.MocapArrivals`,
-        rows of the recorder's ``names``, arrays the recorder may keep) on their ``/vicon/``
-        topics, at their arrival times: each captured after every sample of its vehicle recorded
-        before; ``/tf`` gets them when the run reads them (``record_mocap`` of its snapshot)."""
-        a = arrivals
-        if not (np.isfinite(a.capture_times).all() and np.isfinite(a.arrival_times).all()):
-            raise BagError(f"{self._path}: motion-capture times must be finite, got {a.capture_times}, "
-                           f"{a.arrival_times}")
-        k = len(a.vehicle)
-        if k:
-            self._tick(self._enc.mocap, MocapBlock(a.vehicle, a.capture_times, a.arrival_times, np.ones(k, dtype=bool),
-                                                 a.positions, a.quaternions))
+            self._tick(self._ticks.mocap, MocapBlock(idx, caps, arrs, valid, pos, quat, tf_ns, force,
+                                                     force or self._bag.tap is None))
 
     def record_setpoints(self, time_s: float, names: Sequence[str], batch: SetpointBatch) -> None:
         """Record the setpoints sent at ``time_s`` (fleet clock, s); ``names`` label the batch's
@@ -250,7 +239,7 @@ class BagRecorder:
             sent = None if batch.mask is None else np.array(batch.mask, dtype=bool).reshape(n)
         except ValueError as err:
             raise BagError(f"{self._path}: setpoints for {n} vehicles: {err}") from err
-        self._tick(self._enc.setpoints, self._ns(time_s), idx, vals, sent)
+        self._tick(self._ticks.setpoints, self._ns(time_s), idx, vals, sent)
 
     def record_psg(self, time_s: float, iteration: int, hellinger_distance: float, current_bins: np.ndarray,
                    target_bins: np.ndarray, xi: np.ndarray | None = None, agents: Sequence[str] | None = None) -> None:
@@ -330,22 +319,13 @@ class BagRecorder:
         is not given is logged as NaN: not known). Only for a recorder made with ``simulated=True``."""
         if not self._simulated:
             raise BagError(f"{self._path}: ground truth recorded in a bag of a non-simulated run")
-        labels = tuple(names)
-        idx = self._labels(labels, "truth")
-        n = len(labels)
-        rows = np.full((n, 13), math.nan)  # one copy: written later
-        for lo, k, a in ((0, 3, positions), (3, 4, quaternions), (7, 3, velocities), (10, 3, angular_velocities)):
-            if a is not None:
-                try:
-                    rows[:, lo:lo + k] = np.reshape(a, (n, k))
-                except ValueError as err:
-                    raise BagError(f"{self._path}: truth for {n} vehicles: expected {n} x {k} values, "
-                                   f"got shape {np.shape(a)}") from err
-        twists = velocities is not None or angular_velocities is not None
-        cs = self._contacts(contacts) if contacts else ()
-        self._tick(self._enc.truth, self._ns(time_s), idx, rows, twists)
-        if cs:
-            self._do(self._write_contacts, cs)
+        idx = self._labels(tuple(names), "truth")
+        n = len(idx)
+        p, q, v, w = (None if a is None else self._copy(a, n, k, "truth") for a, k in
+                      ((positions, 3), (quaternions, 4), (velocities, 3), (angular_velocities, 3)))
+        self._tick(self._ticks.truth, self._ns(time_s), idx, p, q, v, w)
+        if contacts:
+            self._do(self._write_contacts, self._contacts(contacts))
 
     def _write_contacts(self, cs: Sequence[tuple]) -> None:
         for c in cs:
@@ -364,18 +344,24 @@ class BagRecorder:
         ``status()`` answers, the origin of its events, every motion-capture sample it makes
         available, and its poses' times on the bag's ns grid. Motion capture: with the
         backend's ``arrivals`` tap (:attr:`hil.backends.Backend.mocap_arrivals`), every sample it
-        hands out, drained every ``mocap_poll_s`` of the clock's sleeps (default 0.1 s) and before
-        every ``poses()``; without one, ``poses()`` polled every ``mocap_poll_s`` (default the
-        lockstep clock's step, or 5 ms on a wall clock: half a frame at 100 Hz)."""
+        hands out, taken each time the queue is written, in the recording thread (the tap's
+        samples wait in the backend until then); without one, ``poses()`` polled every
+        ``mocap_poll_s`` (default the lockstep clock's step, or 5 ms on a wall clock: half a
+        frame at 100 Hz)."""
         from hil.record.watch import WatchedFleet
 
         if mocap_poll_s is None:
-            mocap_poll_s = (_TAP_POLL_S if arrivals is not None else
-                            float(getattr(fleet.clock, "dt", 0.0) or 0.0) or _WALL_POLL_S)
+            mocap_poll_s = float(getattr(fleet.clock, "dt", 0.0) or 0.0) or _WALL_POLL_S
         if not (mocap_poll_s >= 0 and math.isfinite(mocap_poll_s)):
             raise BagError(f"{self._path}: mocap_poll_s must be >= 0 s, got {mocap_poll_s}")
+        if arrivals is not None:
+            with self._lock:
+                if self._bag.tap is not None:
+                    raise BagError(f"{self._path}: a second arrivals tap: the bag has one")
+                arrivals()  # the tap starts here: what arrived before is not this bag's
+                self._bag.tap = arrivals
         self._watching = True
-        watched = WatchedFleet(fleet, self, mocap_poll_s, arrivals)
+        watched = WatchedFleet(fleet, self, 0.0 if arrivals is not None else mocap_poll_s)
         self._watched.add(watched)
         return watched
 
@@ -446,18 +432,19 @@ class BagRecorder:
 
     # --- internals ----------------------------------------------------------------------------
     def _do(self, write: Callable[..., Any], *args: Any) -> None:
-        """Queue ``write(*args)`` on the open bag (:meth:`hil.record.writer.BagWriter.add`:
-        its arguments must not change afterwards)."""
-        self._hand(False, write, args)
+        """Queue ``write(*args)``, made when the queue is written (:meth:`BagWriter.add
+        <hil.record.writer.BagWriter.add>`)."""
+        self._hand(self._bag.add, write, args)
 
-    def _tick(self, write: Callable[..., Any], *args: Any) -> None:
-        """``write(*args, seq)`` now: an encoder method that queues arrays
-        (:meth:`hil.record.writer.BagWriter.tick`; they must not change afterwards)."""
-        self._hand(True, write, args)
+    def _tick(self, queue: Callable[..., Any], *args: Any) -> None:
+        """``queue(seq, *args)`` now: a :class:`hil.record.batches.TickQueue` method, that keeps
+        the arrays ``args`` (:meth:`BagWriter.tick <hil.record.writer.BagWriter.tick>`)."""
+        self._hand(self._bag.tick, queue, args)
 
-    def _hand(self, now: bool, write: Callable[..., Any], args: tuple) -> None:
-        """Hand a record to the open bag; signals wait until it is done. A failure (a full
-        disk, ...) closes the bag with outcome "exception" and raises :class:`BagError`."""
+    def _hand(self, how: Callable[[Callable[..., Any], tuple], None], write: Callable[..., Any], args: tuple) -> None:
+        """Hand a record to the open bag (``how(write, args)``; the arguments must not change
+        afterwards); signals wait until it is done. A failure (a full disk, ...) closes the bag
+        with outcome "exception" and raises :class:`BagError`."""
         guard = self._guard
         with self._lock:
             if self._closed:
@@ -466,7 +453,7 @@ class BagRecorder:
                 self._fail(self._bag.error)
             guard.busy += 1
             try:
-                (self._bag.tick if now else self._bag.add)(write, args)
+                how(write, args)
             except Exception as err:
                 self._fail(err)
             finally:
@@ -516,11 +503,19 @@ class BagRecorder:
             idx = self._label_idx[labels] = tuple(self._index[n] for n in labels)
         return idx
 
+    def _copy(self, a: Any, n: int, k: int, what: str) -> np.ndarray:
+        """A float copy of ``a`` as (n, k)."""
+        try:
+            return np.array(a, dtype=float).reshape(n, k)
+        except ValueError as err:
+            raise BagError(f"{self._path}: {what} of {n} vehicles: expected {n} x {k} values, "
+                           f"got shape {np.shape(a)}") from err
+
     def _ns(self, t: float, what: str = "time") -> int:
-        t = float(t)
-        if not math.isfinite(t):
-            raise BagError(f"{self._path}: {what} must be finite, got {t}")
-        ns = self._origin + round(t * 1e9)
+        try:
+            ns = self._origin + round(float(t) * 1e9)
+        except (ValueError, OverflowError):
+            raise BagError(f"{self._path}: {what} must be finite, got {t}") from None
         if ns < 0:
             raise BagError(f"{self._path}: {what} {t} s is before the bag's time origin")
         return ns

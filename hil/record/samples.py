@@ -11,12 +11,15 @@ back exactly.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from hil.record.contents import BagError
+
+log = logging.getLogger(__name__)
 
 __all__ = ["MocapBlock", "MocapSelection", "Picked", "as_array", "on_ns_grid", "record_highs", "to_ns"]
 
@@ -45,7 +48,7 @@ class MocapBlock:
     the bag's vehicle rows, ``capture_times`` and ``arrival_times`` (K,) s on the fleet clock,
     ``valid`` (K,) which to consider, ``positions`` (K, 3) m, ``quaternions`` (K, 4) xyzw.
     ``tf_ns``: the bag ns the run saw them at (their ``/tf``), None for ``/vicon/`` only;
-    ``force``: written as they are, new or not."""
+    ``force``: written as they are, new or not; ``vicon``: on ``/vicon/`` (else on ``/tf`` only)."""
 
     vehicle: np.ndarray
     capture_times: np.ndarray
@@ -55,9 +58,8 @@ class MocapBlock:
     quaternions: np.ndarray
     tf_ns: int | None = None
     force: bool = False
+    vicon: bool = True
 
-    def arrays(self) -> tuple[np.ndarray, ...]:
-        return (self.vehicle, self.capture_times, self.arrival_times, self.valid, self.positions, self.quaternions)
 
 
 @dataclass(frozen=True, eq=False)
@@ -119,20 +121,26 @@ class MocapSelection:
     def pick(self, blocks: list[tuple[int, MocapBlock]]) -> Picked:
         """The samples to write of ``blocks`` ((first sequence number, block), in the order they
         were recorded; a block's samples take the numbers from there on, its ``/tf`` the next),
-        marked written. Raises BagError for a sample to write whose times are not finite or
-        before the bag's time origin."""
+        marked written. Samples whose times are not finite are left out (a warning says so);
+        raises BagError for one to write before the bag's time origin."""
         cat = np.concatenate
         veh = cat([b.vehicle for _, b in blocks])
         caps = cat([b.capture_times for _, b in blocks])
-        ok = cat([b.valid for _, b in blocks]) & np.isfinite(caps)
-        force = np.repeat([b.force for _, b in blocks], [len(b.vehicle) for _, b in blocks])
-        has_tf = np.repeat([b.tf_ns is not None for _, b in blocks], [len(b.vehicle) for _, b in blocks])
+        arrs = cat([b.arrival_times for _, b in blocks])
+        valid = cat([b.valid for _, b in blocks])
+        ok = valid & np.isfinite(caps)
+        sizes = [len(b.vehicle) for _, b in blocks]
+        force = np.repeat([b.force for _, b in blocks], sizes)
+        has_tf = np.repeat([b.tf_ns is not None for _, b in blocks], sizes)
+        vicon = ok & np.repeat([b.vicon for _, b in blocks], sizes)
+        bad = vicon & ~np.isfinite(arrs)
+        if (valid & ~np.isfinite(caps)).any() or bad.any():
+            log.warning("%s: %d motion-capture samples with times not finite left out", self.where,
+                        int((valid & ~np.isfinite(caps)).sum() + bad.sum()))
         seq = cat([np.arange(s, s + len(b.vehicle)) for s, b in blocks])
         ns = to_ns(np.where(ok, caps, 0.0), self.origin)
-        new = self._newest(ok, force, veh, ns, self.vicon_ns)
-        arrs = cat([b.arrival_times for _, b in blocks])[new]
-        if not np.isfinite(arrs).all():
-            raise BagError(f"{self.where}: motion-capture arrival times must be finite, got {arrs}")
+        new = self._newest(vicon & ~bad, force, veh, ns, self.vicon_ns)
+        arrs = arrs[new]
         arr_ns = to_ns(arrs, self.origin)
         tf = self._newest(ok & has_tf, force, veh, ns, self.tf_ns)
         if (ns[new | tf] < 0).any() or (arr_ns < 0).any():
@@ -144,7 +152,7 @@ class MocapSelection:
         tf_rows = (veh[at], ns[at], pos[at], quat[at])
         messages = []
         lo = 0
-        counts = np.add.reduceat(tf.astype(np.int64), np.cumsum([0] + [len(b.vehicle) for _, b in blocks[:-1]])).tolist()
+        counts = np.add.reduceat(tf.astype(np.int64), np.cumsum([0] + sizes[:-1])).tolist()
         for (s, b), k in zip(blocks, counts):
             if b.tf_ns is not None and k:
                 messages.append((s + len(b.vehicle), b.tf_ns, np.arange(lo, lo + k)))

@@ -2,17 +2,15 @@
 
 :class:`WatchedFleet` has the methods of every Fleet and nothing more. It records every
 ``status()`` answer, notes which events its ``events()`` returned (source "fleet"; the run
-loop's own are "run"), records every motion-capture sample the ground station could see on
-``/vicon/`` (``/tf`` gets the samples when the run reads them): from the backend's arrivals tap
-where it has one (a simulated lab hands out each delivery: nothing to poll), else by reading
-``poses()`` every ``mocap_poll_s`` of its clock's sleeps; and it hands out poses whose capture and
+loop's own are "run"), records the poses the run reads (on ``/tf``; on ``/vicon/`` too unless
+the recorder has the backend's arrivals tap, which has every sample the ground station got: a
+simulated lab's) and, without a tap, every sample the ground station could see on ``/vicon/``,
+by reading ``poses()`` every ``mocap_poll_s`` of its clock's sleeps; and it hands out poses whose capture and
 arrival times are on the bag's ns grid (:func:`hil.record.recorder.on_ns_grid`): the numbers the run
 loop computes with are the ones the bag holds, so a replay reproduces them exactly.
 """
 
 from __future__ import annotations
-
-from typing import Callable
 
 import numpy as np
 
@@ -20,7 +18,6 @@ from hil.interface import (
     Clock,
     Fleet,
     FleetProxy,
-    MocapArrivals,
     PollingClock,
     PoseSnapshot,
     SafetyEvent,
@@ -35,16 +32,11 @@ __all__ = ["WatchedFleet"]
 class WatchedFleet(FleetProxy):
     """``fleet`` with its reports recorded by ``recorder`` (see the module docstring)."""
 
-    def __init__(self, fleet: Fleet, recorder: BagRecorder, mocap_poll_s: float = 0.0,
-                 arrivals: Callable[[], MocapArrivals | None] | None = None) -> None:
+    def __init__(self, fleet: Fleet, recorder: BagRecorder, mocap_poll_s: float = 0.0) -> None:
         super().__init__(fleet)
         self._rec = recorder
         self._polled = b""  # the capture times of the last poll
-        self._arrivals = arrivals
-        if arrivals is not None:
-            arrivals()  # the tap starts here: what arrived before is not this bag's
-        poll = self._poll if arrivals is None else self._drain
-        self._clock = PollingClock(fleet.clock, mocap_poll_s, poll) if mocap_poll_s > 0 else fleet.clock
+        self._clock = PollingClock(fleet.clock, mocap_poll_s, self._poll) if mocap_poll_s > 0 else fleet.clock
 
     def _snapshot(self, seen: bool, s: PoseSnapshot | None = None) -> PoseSnapshot:
         s = self._inner.poses() if s is None else s
@@ -53,11 +45,6 @@ class WatchedFleet(FleetProxy):
         if not self._rec.closed:
             self._rec.record_mocap(self._inner.names, snap, seen=seen)
         return snap
-
-    def _drain(self) -> None:
-        a = self._arrivals()
-        if a is not None and not self._rec.closed:
-            self._rec.record_arrivals(a)
 
     def _poll(self) -> None:
         s = self._inner.poses()
@@ -71,8 +58,6 @@ class WatchedFleet(FleetProxy):
         return self._clock
 
     def poses(self) -> PoseSnapshot:
-        if self._arrivals is not None:
-            self._drain()  # on /vicon/ first, at their arrivals; the snapshot adds /tf
         return self._snapshot(seen=True)
 
     def status(self) -> tuple[VehicleStatus, ...]:

@@ -37,7 +37,7 @@ from rosbags.rosbag2.enums import CompressionFormat, CompressionMode, StoragePlu
 
 from hil.record import messages as M
 from hil.record.encode import Encoder
-from hil.record.samples import MocapSelection
+from hil.record.samples import MocapBlock, MocapSelection
 from hil.record.scene import Scene, scene_markers, targets_of_bins
 
 __all__ = ["BATCH", "BagWriter", "WriterConfig"]
@@ -76,6 +76,7 @@ class BagWriter:
         self._flushed = 0  # messages written when the last flush was made
         self._queue: list[tuple[int, Callable[..., None], tuple]] = []  # (sequence base, write, args)
         self._records = 0  # records since the queue was last written
+        self.tap: Callable[[], Any] | None = None  # a backend's motion-capture arrivals, taken at every drain
         self.error: Exception | None = None  # what the flusher thread failed with
         self.flush_due = False  # set by the flusher thread: the next record flushes
         self._synced = True  # the file was fsync'ed since the last flush
@@ -117,10 +118,10 @@ class BagWriter:
         self._queue.append((self.enc.reserve(), write, args))
         self._recorded()
 
-    def tick(self, write: Callable[..., None], args: tuple) -> None:
-        """The tick record ``write(*args, seq)`` (an :class:`Encoder` method that only queues
-        arrays: :mod:`hil.record.batches`), made now (call under ``lock``)."""
-        write(*args, self.enc.reserve())
+    def tick(self, queue: Callable[..., None], args: tuple) -> None:
+        """The tick record ``queue(seq, *args)`` (a :class:`hil.record.batches.TickQueue`
+        method: it keeps the arrays), made now (call under ``lock``)."""
+        queue(self.enc.reserve(), *args)
         self._recorded()
 
     def _recorded(self) -> None:
@@ -130,10 +131,18 @@ class BagWriter:
         elif self._records >= BATCH:
             self.drain()
 
-    def drain(self) -> None:
-        """Write every queued record (call under ``lock``)."""
+    def drain(self, pull: bool = True) -> None:
+        """Write every queued record (call under ``lock``); with ``pull`` (only in the recording
+        thread: the backend's), what the arrivals tap has first."""
         queue, self._queue = self._queue, []
         enc = self.enc
+        if pull and self.tap is not None:
+            a = self.tap()
+            if a is not None and len(a.vehicle):
+                k = len(a.vehicle)
+                enc.ticks.mocap(enc.reserve(), MocapBlock(np.asarray(a.vehicle, dtype=np.int64), a.capture_times,
+                                                          a.arrival_times, np.ones(k, dtype=bool), a.positions,
+                                                          a.quaternions))
         for seq, write, args in queue:
             enc.resume(seq)
             write(*args)
@@ -159,11 +168,11 @@ class BagWriter:
         self.targets = targets
         self.write_scene(ns)
 
-    def flush(self, sync: bool = True) -> None:
-        """Write the queue, close the pending chunk and hand it to the operating system; with
-        ``sync``, to the disk too (call under ``lock``)."""
+    def flush(self, sync: bool = True, pull: bool = True) -> None:
+        """Write the queue (:meth:`drain`), close the pending chunk and hand it to the operating
+        system; with ``sync``, to the disk too (call under ``lock``)."""
         self.flush_due = False
-        self.drain()
+        self.drain(pull)
         storage = getattr(self.writer, "storage", None)
         close_chunk = getattr(storage, "close_chunk", None)
         if close_chunk is None:  # pragma: no cover - another rosbags: chunks close every 1 MiB
@@ -192,7 +201,7 @@ class BagWriter:
                     with self.lock:
                         if self._stop.is_set():
                             return
-                        self.flush(sync=False)
+                        self.flush(sync=False, pull=False)
                 self._sync()  # outside the lock: the recording goes on meanwhile
             except Exception as err:  # the next record or the close reports it
                 log.exception("bag %s: flush failed", self.cfg.path)
