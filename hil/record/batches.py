@@ -141,6 +141,7 @@ class TickQueue:
         return out
 
     def _mocap_parts(self, out: list[Part]) -> None:
+        self._mocap.sort(key=lambda sb: sb[0])  # in the order recorded (reads are queued when written)
         pk = self._sel.pick(self._mocap)
         if len(pk.vehicle):
             rows = _transforms(pk.capture_ns[:, None], pk.positions[:, None], pk.quaternions[:, None])

@@ -14,6 +14,7 @@ are recorded (``Typestore.serialize_cdr``) and wait in the same queue. Topics an
 from __future__ import annotations
 
 import math
+import operator
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -118,8 +119,12 @@ class Encoder:
             self._plain = []
         order = np.argsort(np.concatenate(seqs), kind="stable").tolist()
         write = self._write
-        for j in order:
-            write(conns[j], times[j], datas[j])
+        if len(order) == 1:
+            write(conns[0], times[0], datas[0])
+        else:
+            pick = operator.itemgetter(*order)
+            for conn, ns, data in zip(pick(conns), pick(times), pick(datas)):
+                write(conn, ns, data)
         self.count += len(order)
         self.last_ns = max(self.last_ns, max(times))
 

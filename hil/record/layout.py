@@ -78,15 +78,14 @@ class Layout:
                        for k in offsets if len(offsets[k])]
 
     def pack(self, rows: Sequence[Sequence[float]]) -> list:
-        """The CDR bytes of one message per row (memoryviews into one buffer)."""
+        """The CDR bytes of one message per row (the rows of one uint8 array)."""
         k, size = len(rows), self.size
         vals = np.array(rows, dtype=np.float64).reshape(k, -1)
         buf = np.empty((k, size), dtype=np.uint8)
         buf[:] = self.template
         for dtype, cols, idx in self._parts:
             buf[:, idx] = np.ascontiguousarray(vals[:, cols], dtype=dtype).view(np.uint8).reshape(k, len(cols), -1)
-        mv = memoryview(buf.tobytes())
-        return [mv[j * size:(j + 1) * size] for j in range(k)]
+        return list(buf)
 
 
 def _sentinels(paths: Sequence[tuple[str, str]], rng: np.random.Generator) -> list[float]:

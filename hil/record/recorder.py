@@ -365,6 +365,15 @@ class BagRecorder:
         self._watched.add(watched)
         return watched
 
+    def note_read(self, snapshot: PoseSnapshot) -> None:
+        """The run read ``snapshot`` (rows in ``names`` order, arrays the recorder may keep) from
+        a fleet :meth:`watch` made: recorded as ``record_mocap(snapshot)`` does, at the clock's
+        time now, when the queue is next written (call it from the recording thread only: it
+        takes no lock; nothing once the bag is closed)."""
+        if not self._closed:  # its place in the bag's order taken now
+            self._bag.reads.append((self._enc.reserve(), self._clock.now() if self._clock is not None else None,
+                                    snapshot))
+
     def watches(self, fleet: Fleet) -> bool:
         """Whether ``fleet`` is one :meth:`watch` made: it records the poses read from it."""
         return fleet in self._watched

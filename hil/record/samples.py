@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -42,8 +42,7 @@ def as_array(x: Any, n: int, k: int) -> np.ndarray:
         raise BagError(f"expected {n} x {k} values, got shape {np.shape(x)}") from err
 
 
-@dataclass(frozen=True, eq=False)
-class MocapBlock:
+class MocapBlock(NamedTuple):  # a tuple: made at every read
     """Motion-capture samples as a recorder was given them (its own copies): ``vehicle`` (K,)
     the bag's vehicle rows, ``capture_times`` and ``arrival_times`` (K,) s on the fleet clock,
     ``valid`` (K,) which to consider, ``positions`` (K, 3) m, ``quaternions`` (K, 4) xyzw.
@@ -59,7 +58,6 @@ class MocapBlock:
     tf_ns: int | None = None
     force: bool = False
     vicon: bool = True
-
 
 
 @dataclass(frozen=True, eq=False)

@@ -38,27 +38,26 @@ class WatchedFleet(FleetProxy):
         self._polled = b""  # the capture times of the last poll
         self._clock = PollingClock(fleet.clock, mocap_poll_s, self._poll) if mocap_poll_s > 0 else fleet.clock
 
-    def _snapshot(self, seen: bool, s: PoseSnapshot | None = None) -> PoseSnapshot:
-        s = self._inner.poses() if s is None else s
-        snap = PoseSnapshot(s.positions, s.quaternions, on_ns_grid(s.capture_times), on_ns_grid(s.arrival_times),
-                            s.valid)
-        if not self._rec.closed:
-            self._rec.record_mocap(self._inner.names, snap, seen=seen)
-        return snap
+    def _snapshot(self, s: PoseSnapshot) -> PoseSnapshot:
+        """``s`` on the ns grid, in arrays of its own (the recorder keeps them)."""
+        return PoseSnapshot(np.array(s.positions, dtype=float), np.array(s.quaternions, dtype=float),
+                            on_ns_grid(s.capture_times), on_ns_grid(s.arrival_times), np.array(s.valid, dtype=bool))
 
     def _poll(self) -> None:
         s = self._inner.poses()
         key = np.asarray(s.capture_times).tobytes()
-        if key != self._polled:  # new samples since the last poll
+        if key != self._polled and not self._rec.closed:  # new samples since the last poll
             self._polled = key
-            self._snapshot(seen=False, s=s)
+            self._rec.record_mocap(self._inner.names, self._snapshot(s), seen=False)
 
     @property
     def clock(self) -> Clock:
         return self._clock
 
     def poses(self) -> PoseSnapshot:
-        return self._snapshot(seen=True)
+        snap = self._snapshot(self._inner.poses())
+        self._rec.note_read(snap)
+        return snap
 
     def status(self) -> tuple[VehicleStatus, ...]:
         st = self._inner.status()

@@ -36,6 +36,7 @@ from rosbags.rosbag2 import Writer
 from rosbags.rosbag2.enums import CompressionFormat, CompressionMode, StoragePlugin
 
 from hil.record import messages as M
+from hil.record.contents import BagError
 from hil.record.encode import Encoder
 from hil.record.samples import MocapBlock, MocapSelection
 from hil.record.scene import Scene, scene_markers, targets_of_bins
@@ -77,6 +78,7 @@ class BagWriter:
         self._queue: list[tuple[int, Callable[..., None], tuple]] = []  # (sequence base, write, args)
         self._records = 0  # records since the queue was last written
         self.tap: Callable[[], Any] | None = None  # a backend's motion-capture arrivals, taken at every drain
+        self.reads: list[tuple[int, float | None, Any]] = []  # (seq, clock s, PoseSnapshot): BagRecorder.note_read
         self.error: Exception | None = None  # what the flusher thread failed with
         self.flush_due = False  # set by the flusher thread: the next record flushes
         self._synced = True  # the file was fsync'ed since the last flush
@@ -136,6 +138,8 @@ class BagWriter:
         thread: the backend's), what the arrivals tap has first."""
         queue, self._queue = self._queue, []
         enc = self.enc
+        if pull and self.reads:
+            self._reads()
         if pull and self.tap is not None:
             a = self.tap()
             if a is not None and len(a.vehicle):
@@ -148,6 +152,21 @@ class BagWriter:
             write(*args)
         self._records = 0
         enc.emit()
+
+    def _reads(self) -> None:
+        """The poses the run read, as record_mocap(snapshot) records them: on /tf (on /vicon/
+        too without a tap)."""
+        reads, self.reads = self.reads, []
+        ticks, origin, n = self.enc.ticks, self.cfg.origin_ns, len(self.cfg.names)
+        every = np.arange(n, dtype=np.int64)
+        for seq, t, s in reads:
+            if len(s.valid) != n:
+                raise BagError(f"{self.cfg.path}: a read of {len(s.valid)} vehicles; the bag records {n}")
+            caps = s.capture_times
+            if t is None:  # no clock: when the newest of them was captured
+                t = float(np.max(caps[s.valid & np.isfinite(caps)], initial=0.0))
+            ticks.mocap(seq, MocapBlock(every, caps, s.arrival_times, s.valid, s.positions,
+                                                       s.quaternions, origin + round(t * 1e9), False, self.tap is None))
 
     def write_scene(self, ns: int) -> None:
         """The scene with the current targets on ``/scene`` (nothing without a scene)."""
