@@ -261,7 +261,7 @@ class _TimedRecorder:
         self._rec = rec
         self.inside = 0.0
         self.cpu = 0.0
-        for name in [n for n in dir(rec) if n.startswith("record_")] + ["close"]:
+        for name in [n for n in dir(rec) if n.startswith("record_")] + ["note_read", "close"]:
             setattr(rec, name, self._timed(getattr(rec, name)))
 
     def _timed(self, method):

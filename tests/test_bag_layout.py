@@ -90,7 +90,7 @@ def test_mocap_messages_equal_serialize_cdr(samples, rounds):
         want.append(("/tf", seen, _ser(TY[M.T_TFMSG](transforms=[_tf(round(c * 1e9), NAMES[i], p, q)
                                                                  for i, c, _, p, q in samples]), M.T_TFMSG)))
     enc.emit()
-    assert out == want
+    assert out == sorted(want, key=lambda m: m[1])  # in log time, ties in the order recorded
     assert enc.count == len(want)
 
 
@@ -120,7 +120,7 @@ def test_truth_messages_equal_serialize_cdr(ns, rows, rounds):
             msg = TY[M.T_TFMSG](transforms=[_tf(ns, f"truth/{NAMES[i]}", p[i], q[i]) for i in ok])
             want.append(("/tf", ns, _ser(msg, M.T_TFMSG)))
     enc.emit()
-    assert out == want
+    assert out == sorted(want, key=lambda m: m[1])  # in log time, ties in the order recorded
 
 
 @settings(max_examples=25, deadline=None)
@@ -146,7 +146,7 @@ def test_setpoint_messages_equal_serialize_cdr(ns, vals, sent, rounds):
         msg = TY[M.T_TRAJ](header=_header(ns), joint_names=[NAMES[i] for i in idx], points=[point])
         want.append(("/setpoints", ns, _ser(msg, M.T_TRAJ)))
     enc.emit()
-    assert out == want
+    assert out == sorted(want, key=lambda m: m[1])  # in log time, ties in the order recorded
 
 
 def test_every_batched_type_has_a_layout_and_a_field_found_twice_falls_back():
