@@ -28,6 +28,7 @@ import os
 import re
 import threading
 import time
+import weakref
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
@@ -35,11 +36,10 @@ import numpy as np
 
 from hil.interface import Clock, Fleet, MocapArrivals, PoseSnapshot, SafetyEvent, SetpointBatch, VehicleStatus
 from hil.record.contents import BagError, Contact, InfeasibleEvent, MocapSamples, SignalExit
-from hil.record.encode import to_body
 from hil.record import metadata
 from hil.record.messages import load_msg_definitions
 from hil.record.scene import Scene
-from hil.record.samples import MocapSelection, as_array, on_ns_grid
+from hil.record.samples import MocapBlock, on_ns_grid
 from hil.record.signals import SignalGuard
 from hil.record.writer import BagWriter, WriterConfig
 
@@ -49,7 +49,6 @@ log = logging.getLogger(__name__)
 
 _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 _WALL_POLL_S = 0.005  # motion capture polled on a wall clock (s)
-_TAP_POLL_S = 0.1  # a backend's arrivals tap drained every 0.1 s of the clock's sleeps (s)
 _OPEN: "set[BagRecorder]" = set()  # kept alive until closed, so the exit hook closes them
 
 
@@ -114,22 +113,24 @@ class BagRecorder:
         if not self._path.parent.is_dir():
             raise BagError(f"cannot create bag {self._path}: no folder {self._path.parent}")
         self._index = {n: i for i, n in enumerate(self._names)}
-        self._label_idx: dict[tuple[str, ...], list[int]] = {}
+        self._label_idx: dict[tuple[str, ...], tuple[int, ...]] = {}
+        self._all = np.arange(len(self._names), dtype=np.int64)
         self._origin = int(time_origin_ns)
         self._clock = clock
         self._simulated = bool(simulated)
         self._lock = threading.RLock()
         self._guard = SignalGuard(f"bag {self._path}")
         self._closed = False
-        self._mocap_sel = MocapSelection(len(self._names), self._origin, str(self._path))
+        self._last_snapshot: dict[tuple, bytes] = {}  # per kind of snapshot: the capture times of the last
         self._watching = False
+        self._watched: "weakref.WeakSet[Fleet]" = weakref.WeakSet()  # the fleets watch() made
         self._fleet_events: dict[int, SafetyEvent] = {}
         version = metadata.project_version() if project_version is None else project_version
         t0 = float(start_time) if start_time is not None else (clock.now() if clock is not None else 0.0)
         info, custom = metadata.run_metadata(self._names, experiment_name, experiment_text, int(seed), version,
                                              backend, self._simulated, clock_step_s, self._origin)
         cfg = WriterConfig(self._path, self._names, self._simulated, load_msg_definitions(), custom, info,
-                           self._ns(t0), float(flush_interval_s), scene)
+                           self._ns(t0), float(flush_interval_s), scene, self._origin)
         try:
             self._bag = BagWriter(cfg, self._lock)
         except BagError:
@@ -137,6 +138,7 @@ class BagRecorder:
         except Exception as err:
             raise BagError(f"cannot create bag {self._path}: {type(err).__name__}: {err}") from err
         self._enc = self._bag.enc
+        self._ticks = self._enc.ticks
         self._final_count = 0
         _OPEN.add(self)
         if handle_signals:
@@ -164,51 +166,63 @@ class BagRecorder:
 
     # --- the recording API --------------------------------------------------------------------
     def record_mocap(self, data: PoseSnapshot | MocapSamples | Sequence[str], snapshot: PoseSnapshot | None = None,
-                     rows: np.ndarray | None = None, *, seen: bool = True) -> int:
-        """Record motion-capture samples; returns how many were recorded. Three forms:
+                     rows: np.ndarray | None = None, *, seen: bool = True) -> None:
+        """Record motion-capture samples. Three forms:
 
         - ``record_mocap(snapshot)``: rows in the recorder's ``names`` order, deduplicated: a
-          vehicle's sample is recorded when it is valid and its capture time is new (an occluded
-          vehicle repeats its last sample; vicon_bridge publishes nothing then);
+          vehicle's sample is recorded when it is valid and captured after every sample of it
+          recorded before (an occluded vehicle repeats its last sample; vicon_bridge publishes
+          nothing then);
         - ``record_mocap(names, snapshot, rows=None)``: the same with rows labelled by ``names``;
           ``rows`` (indices) limits it to those rows;
         - ``record_mocap(MocapSamples(...))``: every row as given.
 
-        Each sample goes to its ``/vicon/`` topic at its arrival time and, the first time the
-        run sees it, with the others it sees then to ``/tf`` at the clock's time now.
-        ``seen=False`` is a background poll (:meth:`watch`): the run does not see these yet."""
-        if isinstance(data, MocapSamples):
+        Each sample goes to its ``/vicon/`` topic at its arrival time (from the backend's
+        arrivals tap instead, when :meth:`watch` was given one: it has every sample) and, the
+        first time the run sees it, with the others it sees then to ``/tf`` at the clock's time
+        now. ``seen=False`` is a background poll (:meth:`watch`): the run does not see these
+        yet. Which samples are new is worked out when the queue is written, for many records at
+        once (:mod:`hil.record.samples`)."""
+        force = isinstance(data, MocapSamples)
+        if force:
             labels = tuple(data.names)
         elif isinstance(data, PoseSnapshot):
-            data, labels = data, self._names
+            labels = self._names
         elif snapshot is not None:
             data, labels = snapshot, tuple(data)
         else:
             raise TypeError("record_mocap takes a PoseSnapshot, MocapSamples, or (names, snapshot, rows)")
-        picked = self._mocap_sel.select(self._labels(labels, "mocap"), data, rows, seen)
-        if picked is None:
-            return 0
-        new, tf = picked
-        now = self._ns(self._clock.now()) if self._clock is not None else max(r[1] for r in new + tf)
-        self._do(self._mocap, new, tf, now)
-        self._mocap_sel.written(new, tf)
-        return len(new)
-
-    def record_arrivals(self, arrivals: MocapArrivals) -> int:
-        """Record the samples a backend's tap saw arrive (:class:`hil.interface.MocapArrivals`,
-        rows of the recorder's ``names``) on their ``/vicon/`` topics, at their arrival times;
-        ``/tf`` gets them when the run reads them (``record_mocap`` of its snapshot). Returns
-        how many were recorded."""
-        new = self._mocap_sel.arrivals(arrivals)
-        if new is None:
-            return 0
-        self._do(self._enc.vicon, new)
-        self._mocap_sel.written(new, ())
-        return len(new)
-
-    def _mocap(self, new: list[tuple], tf: list[tuple], now: int) -> None:
-        self._enc.vicon(new)
-        self._enc.tf(tf, now)
+        idx = self._all if labels == self._names else np.array(self._labels(labels, "mocap"), dtype=np.int64)
+        m = len(idx)
+        caps = np.array(data.capture_times, dtype=float)  # copies: written later
+        if not force:
+            key, slot = caps.tobytes(), (labels, seen, None if rows is None else np.asarray(rows).tobytes())
+            if key == self._last_snapshot.get(slot):
+                return  # the same samples as the last snapshot (the common case when polled often)
+            self._last_snapshot[slot] = key
+        try:
+            caps = caps.reshape(m)
+            arrs = np.array(data.arrival_times, dtype=float).reshape(m)
+            valid = np.ones(m, dtype=bool) if force else np.array(data.valid, dtype=bool).reshape(m)
+            pos = np.array(data.positions, dtype=float).reshape(m, 3)
+            quat = np.array(data.quaternions, dtype=float).reshape(m, 4)
+        except ValueError as err:
+            raise BagError(f"{self._path}: motion capture of {m} vehicles: {err}") from err
+        if force and not (np.isfinite(caps).all() and np.isfinite(arrs).all()):
+            raise BagError(f"{self._path}: motion-capture times must be finite, got {caps}, {arrs}")
+        if rows is not None and not force:
+            picked = np.zeros(m, dtype=bool)
+            picked[np.asarray(rows, dtype=np.int64).reshape(-1)] = True
+            valid &= picked
+        tf_ns = None
+        if seen or force:
+            if self._clock is not None:
+                tf_ns = self._ns(self._clock.now())
+            else:  # no clock: when the newest of them was captured
+                tf_ns = self._ns(float(np.max(caps[valid & np.isfinite(caps)], initial=0.0)))
+        if m:
+            self._tick(self._ticks.mocap, MocapBlock(idx, caps, arrs, valid, pos, quat, tf_ns, force,
+                                                     force or self._bag.tap is None))
 
     def record_setpoints(self, time_s: float, names: Sequence[str], batch: SetpointBatch) -> None:
         """Record the setpoints sent at ``time_s`` (fleet clock, s); ``names`` label the batch's
@@ -216,13 +230,16 @@ class BagRecorder:
         labels = tuple(names)
         idx = self._labels(labels, "setpoints")
         n = len(labels)
-        try:  # one copy: written later
-            vals = np.hstack([np.reshape(batch.positions, (n, 3)), np.reshape(batch.velocities, (n, 3)),
-                              np.reshape(batch.accelerations, (n, 3)), np.reshape(batch.yaws, (n, 1))]).astype(float)
+        vals = np.empty((n, 10))  # one copy: written later
+        try:
+            vals[:, 0:3] = np.reshape(batch.positions, (n, 3))
+            vals[:, 3:6] = np.reshape(batch.velocities, (n, 3))
+            vals[:, 6:9] = np.reshape(batch.accelerations, (n, 3))
+            vals[:, 9] = np.reshape(batch.yaws, n)
             sent = None if batch.mask is None else np.array(batch.mask, dtype=bool).reshape(n)
         except ValueError as err:
             raise BagError(f"{self._path}: setpoints for {n} vehicles: {err}") from err
-        self._do(self._enc.setpoints, self._ns(time_s), idx, vals, sent)
+        self._tick(self._ticks.setpoints, self._ns(time_s), idx, vals, sent)
 
     def record_psg(self, time_s: float, iteration: int, hellinger_distance: float, current_bins: np.ndarray,
                    target_bins: np.ndarray, xi: np.ndarray | None = None, agents: Sequence[str] | None = None) -> None:
@@ -302,41 +319,24 @@ class BagRecorder:
         is not given is logged as NaN: not known). Only for a recorder made with ``simulated=True``."""
         if not self._simulated:
             raise BagError(f"{self._path}: ground truth recorded in a bag of a non-simulated run")
-        labels = tuple(names)
-        idx = self._labels(labels, "truth")
-        n = len(labels)
-        p = as_array(positions, n, 3)  # copies: written later
-        q = np.full((n, 4), math.nan) if quaternions is None else as_array(quaternions, n, 4)
-        v = w = None  # the Odometry's twist is in the body frame
-        if velocities is not None or angular_velocities is not None:
-            vw = np.full((n, 3, 2), math.nan)
-            for k, a in enumerate((velocities, angular_velocities)):
-                if a is not None:
-                    vw[:, :, k] = as_array(a, n, 3)
-            vw = to_body(q, vw)
-            v, w = vw[:, :, 0].tolist(), vw[:, :, 1].tolist()
-        cs = self._contacts(contacts)
-        ns = self._ns(time_s)
+        idx = self._labels(tuple(names), "truth")
+        n = len(idx)
+        p, q, v, w = (None if a is None else self._copy(a, n, k, "truth") for a, k in
+                      ((positions, 3), (quaternions, 4), (velocities, 3), (angular_velocities, 3)))
+        self._tick(self._ticks.truth, self._ns(time_s), idx, p, q, v, w)
+        if contacts:
+            self._do(self._write_contacts, self._contacts(contacts))
 
-        def write() -> None:
-            self._enc.truth(ns, idx, p, q, v, w)
-            for c in cs:
-                self._enc.contact(*c)
-
-        self._do(write)
+    def _write_contacts(self, cs: Sequence[tuple]) -> None:
+        for c in cs:
+            self._enc.contact(*c)
 
     def record_contacts(self, contacts: Iterable[Contact | dict]) -> None:
         """Record physics contacts (simulated runs only): :class:`Contact` objects or dicts with
         ``time`` s and ``bodies`` (two names), optionally ``position`` (3,) m and ``normal_force`` N."""
         if not self._simulated:
             raise BagError(f"{self._path}: contacts recorded in a bag of a non-simulated run")
-        cs = self._contacts(contacts)
-
-        def write() -> None:
-            for c in cs:
-                self._enc.contact(*c)
-
-        self._do(write)
+        self._do(self._write_contacts, self._contacts(contacts))
 
     def watch(self, fleet: Fleet, mocap_poll_s: float | None = None,
               arrivals: Callable[[], MocapArrivals | None] | None = None) -> Fleet:
@@ -344,18 +344,39 @@ class BagRecorder:
         ``status()`` answers, the origin of its events, every motion-capture sample it makes
         available, and its poses' times on the bag's ns grid. Motion capture: with the
         backend's ``arrivals`` tap (:attr:`hil.backends.Backend.mocap_arrivals`), every sample it
-        hands out, drained every ``mocap_poll_s`` of the clock's sleeps (default 0.1 s) and before
-        every ``poses()``; without one, ``poses()`` polled every ``mocap_poll_s`` (default the
-        lockstep clock's step, or 5 ms on a wall clock: half a frame at 100 Hz)."""
+        hands out, taken each time the queue is written, in the recording thread (the tap's
+        samples wait in the backend until then); without one, ``poses()`` polled every
+        ``mocap_poll_s`` (default the lockstep clock's step, or 5 ms on a wall clock: half a
+        frame at 100 Hz)."""
         from hil.record.watch import WatchedFleet
 
         if mocap_poll_s is None:
-            mocap_poll_s = (_TAP_POLL_S if arrivals is not None else
-                            float(getattr(fleet.clock, "dt", 0.0) or 0.0) or _WALL_POLL_S)
+            mocap_poll_s = float(getattr(fleet.clock, "dt", 0.0) or 0.0) or _WALL_POLL_S
         if not (mocap_poll_s >= 0 and math.isfinite(mocap_poll_s)):
             raise BagError(f"{self._path}: mocap_poll_s must be >= 0 s, got {mocap_poll_s}")
+        if arrivals is not None:
+            with self._lock:
+                if self._bag.tap is not None:
+                    raise BagError(f"{self._path}: a second arrivals tap: the bag has one")
+                arrivals()  # the tap starts here: what arrived before is not this bag's
+                self._bag.tap = arrivals
         self._watching = True
-        return WatchedFleet(fleet, self, mocap_poll_s, arrivals)
+        watched = WatchedFleet(fleet, self, 0.0 if arrivals is not None else mocap_poll_s)
+        self._watched.add(watched)
+        return watched
+
+    def note_read(self, snapshot: PoseSnapshot) -> None:
+        """The run read ``snapshot`` (rows in ``names`` order, arrays the recorder may keep) from
+        a fleet :meth:`watch` made: recorded as ``record_mocap(snapshot)`` does, at the clock's
+        time now, when the queue is next written (call it from the recording thread only: it
+        takes no lock; nothing once the bag is closed)."""
+        if not self._closed:  # its place in the bag's order taken now
+            self._bag.reads.append((self._enc.reserve(), self._clock.now() if self._clock is not None else None,
+                                    snapshot))
+
+    def watches(self, fleet: Fleet) -> bool:
+        """Whether ``fleet`` is one :meth:`watch` made: it records the poses read from it."""
+        return fleet in self._watched
 
     def note_fleet_events(self, events: Sequence[SafetyEvent]) -> None:
         """The events the watched fleet's ``events()`` just returned (recorded with source "fleet")."""
@@ -420,9 +441,19 @@ class BagRecorder:
 
     # --- internals ----------------------------------------------------------------------------
     def _do(self, write: Callable[..., Any], *args: Any) -> None:
-        """Queue ``write(*args)`` on the open bag (:meth:`hil.record.writer.BagWriter.add`:
-        its arguments must not change afterwards); signals wait until it is done. A failure (a
-        full disk, ...) closes the bag with outcome "exception" and raises :class:`BagError`."""
+        """Queue ``write(*args)``, made when the queue is written (:meth:`BagWriter.add
+        <hil.record.writer.BagWriter.add>`)."""
+        self._hand(self._bag.add, write, args)
+
+    def _tick(self, queue: Callable[..., Any], *args: Any) -> None:
+        """``queue(seq, *args)`` now: a :class:`hil.record.batches.TickQueue` method, that keeps
+        the arrays ``args`` (:meth:`BagWriter.tick <hil.record.writer.BagWriter.tick>`)."""
+        self._hand(self._bag.tick, queue, args)
+
+    def _hand(self, how: Callable[[Callable[..., Any], tuple], None], write: Callable[..., Any], args: tuple) -> None:
+        """Hand a record to the open bag (``how(write, args)``; the arguments must not change
+        afterwards); signals wait until it is done. A failure (a full disk, ...) closes the bag
+        with outcome "exception" and raises :class:`BagError`."""
         guard = self._guard
         with self._lock:
             if self._closed:
@@ -431,7 +462,7 @@ class BagRecorder:
                 self._fail(self._bag.error)
             guard.busy += 1
             try:
-                self._bag.add(write, *args)
+                how(write, args)
             except Exception as err:
                 self._fail(err)
             finally:
@@ -470,7 +501,7 @@ class BagRecorder:
         if name not in self._index:
             raise BagError(f"{self._path}: unknown vehicle {name!r}; the bag records {list(self._names)}")
 
-    def _labels(self, labels: tuple[str, ...], what: str) -> list[int]:
+    def _labels(self, labels: tuple[str, ...], what: str) -> tuple[int, ...]:
         """The vehicle indices of ``labels`` (cached per labels)."""
         idx = self._label_idx.get(labels)
         if idx is None:
@@ -478,14 +509,22 @@ class BagRecorder:
             if unknown:
                 raise BagError(f"{self._path}: {what} of unknown vehicles {unknown}; "
                                f"the bag records {list(self._names)}")
-            idx = self._label_idx[labels] = [self._index[n] for n in labels]
+            idx = self._label_idx[labels] = tuple(self._index[n] for n in labels)
         return idx
 
+    def _copy(self, a: Any, n: int, k: int, what: str) -> np.ndarray:
+        """A float copy of ``a`` as (n, k)."""
+        try:
+            return np.array(a, dtype=float).reshape(n, k)
+        except ValueError as err:
+            raise BagError(f"{self._path}: {what} of {n} vehicles: expected {n} x {k} values, "
+                           f"got shape {np.shape(a)}") from err
+
     def _ns(self, t: float, what: str = "time") -> int:
-        t = float(t)
-        if not math.isfinite(t):
-            raise BagError(f"{self._path}: {what} must be finite, got {t}")
-        ns = self._origin + round(t * 1e9)
+        try:
+            ns = self._origin + round(float(t) * 1e9)
+        except (ValueError, OverflowError):
+            raise BagError(f"{self._path}: {what} must be finite, got {t}") from None
         if ns < 0:
             raise BagError(f"{self._path}: {what} {t} s is before the bag's time origin")
         return ns
