@@ -8,9 +8,9 @@ iteration and the video's speed. The video's frame is kept from one frame to the
 (:class:`_Canvas`): only the rectangles the moving things were drawn in, this frame and the last,
 are restored from the room and converted to the encoder's I420 again, so a frame costs 1.5-2.5
 ms to draw and convert at 1280 x 720 with four vehicles (the room is rendered once, at half
-resolution with its small bodies at full, :meth:`RunPictures._render_room`); the encoder (x264, one thread, a process of its
-own) about 2-3 ms more, the same for a frame identical to the last, so the frame rate sets the
-pictures' share of a run (``bench/experiments.py`` measures it: :attr:`RunPictures.busy_cpu_s`,
+resolution with its small bodies at full, :meth:`RunPictures._render_room`); the encoder (x264,
+one thread, a process of its own) about 2-3 ms more, the same for a frame identical to the last,
+so the frame rate sets the pictures' share of a run (``bench/experiments.py`` measures it: :attr:`RunPictures.busy_cpu_s`,
 ``VideoWriter.feed_cpu_s`` and the encoder's process).
 
 - **video**: a frame each ``1 / camera.config.rate_hz`` simulated seconds (5 Hz by default: the
