@@ -3,8 +3,7 @@ rows packed by numpy is byte for byte what rosbags' ``Typestore.serialize_cdr`` 
 message built from scratch (typestore classes, keyword arguments), for random values (NaN and
 infinities with their payloads and signs, negative zeros, stamps up to 2^31 s), for every type
 written that way: ``/vicon/`` TransformStamped, ``/tf`` TFMessage (mocap and truth frames, any
-set of them), truth Odometry, ``/setpoints`` MultiDOFJointTrajectory (any set of vehicles) and
-plans (Path and MultiDOFJointTrajectory, any number of knots)."""
+set of them), truth Odometry and ``/setpoints`` MultiDOFJointTrajectory (any set of vehicles)."""
 
 from __future__ import annotations
 
@@ -202,33 +201,3 @@ def test_truth_with_velocities_on_odometry_and_poses_alone_on_tf(tmp_path):
     with open(tmp_path / "b" / "b.mcap", "rb") as f:
         topics = [c.topic for _, c, _ in make_reader(f).iter_messages()]
     assert topics.count("/truth/cf2/odom") == 3
-
-
-@settings(max_examples=25, deadline=None)
-@given(st.integers(0, (2**31 - 1001) * NS), st.integers(0, 2),
-       st.lists(st.tuples(st.integers(0, 10**12), vec3, vec3, vec3), min_size=1, max_size=5),
-       st.integers(1, 3))
-def test_plan_messages_equal_serialize_cdr(ns, vehicle, knots, rounds):
-    """A plan: ``/<name>/plan`` (Path, poses stamped with the knots' times) and
-    ``/<name>/plan/trajectory`` (positions, velocities, accelerations, times from the plan's)."""
-    enc, out = _encoder()
-    times = np.array([ns + k[0] for k in knots], dtype=np.int64)
-    p, v, a = (np.array([k[j] for k in knots]) for j in (1, 2, 3))
-    name = NAMES[vehicle]
-    zero = [0.0, 0.0, 0.0]
-    poses = [TY[M.T_POSE](header=_header(int(t)), pose=TY["geometry_msgs/msg/Pose"](
-        position=_vec(pk, "Point"), orientation=_quat([0.0, 0.0, 0.0, 1.0]))) for t, pk in zip(times, p)]
-    points = [TY["trajectory_msgs/msg/MultiDOFJointTrajectoryPoint"](
-        transforms=[TY["geometry_msgs/msg/Transform"](translation=_vec(pk), rotation=_quat([0.0, 0.0, 0.0, 1.0]))],
-        velocities=[TY["geometry_msgs/msg/Twist"](linear=_vec(vk), angular=_vec(zero))],
-        accelerations=[TY["geometry_msgs/msg/Twist"](linear=_vec(ak), angular=_vec(zero))],
-        time_from_start=TY["builtin_interfaces/msg/Duration"](sec=int(t - ns) // NS, nanosec=int(t - ns) % NS))
-        for t, pk, vk, ak in zip(times, p, v, a)]
-    want = []
-    for _ in range(rounds):
-        enc.ticks.plan(enc.reserve(), ns, vehicle, times, p, v, a)
-        want += [(f"/{name}/plan", ns, _ser(TY[M.T_PATH](header=_header(ns), poses=poses), M.T_PATH)),
-                 (f"/{name}/plan/trajectory", ns, _ser(TY[M.T_TRAJ](header=_header(ns), joint_names=[name],
-                                                                    points=points), M.T_TRAJ))]
-    enc.emit()
-    assert out == sorted(want, key=lambda m: m[1])  # in log time, ties in the order recorded

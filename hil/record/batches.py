@@ -71,14 +71,12 @@ def _transforms(cap_ns: np.ndarray, p: np.ndarray, q: np.ndarray) -> np.ndarray:
 class TickQueue:
     """The queued tick messages of a bag's vehicles (see the module docstring): ``vicon`` and
     ``odom`` the connections per vehicle (None: no such topic), ``tf`` and ``setpoints`` the
-    shared topics' connections, ``plans`` each vehicle's ``/<name>/plan`` and
-    ``/<name>/plan/trajectory``; ``truth_frame0`` the ``/tf`` frame number of the first
-    vehicle's truth (frames ``0..n-1`` are the mocap's); ``selection`` what motion capture is new."""
+    shared topics' connections; ``truth_frame0`` the ``/tf`` frame number of the first
+    vehicle's truth (frames ``0..n-1`` are the mocap's)."""
 
-    def __init__(self, vicon: Sequence[Any], odom: Sequence[Any], tf: Any, setpoints: Any,
-                 plans: Sequence[tuple[Any, Any]], truth_frame0: int, selection: MocapSelection) -> None:
+    def __init__(self, vicon: Sequence[Any], odom: Sequence[Any], tf: Any, setpoints: Any, truth_frame0: int,
+                 selection: MocapSelection) -> None:
         self._conns = {"vicon": list(vicon), "odom": list(odom)}
-        self._plan_conns = list(plans)
         self._sel = selection
         self._tf_conn, self._sp_conn = tf, setpoints
         self._truth0 = truth_frame0
@@ -89,10 +87,9 @@ class TickQueue:
         self._tf: dict[tuple, list[tuple]] = {}  # frames: [(seq (B,), ns (B,), capture ns (B, k), p, q)]
         self._truth: dict[tuple, list[tuple]] = {}  # (vehicles, with twists): [(seq, ns, rows (n, 13))]
         self._sp: dict[tuple, list[tuple]] = {}  # vehicles: [(seq, ns, rows (m, 10))]
-        self._plans: dict[tuple, list[tuple]] = {}  # (vehicle, knots): [(seq, ns, times ns (K,), p, v, a)]
 
     def __bool__(self) -> bool:
-        return bool(self._mocap or self._tf or self._truth or self._sp or self._plans)
+        return bool(self._mocap or self._tf or self._truth or self._sp)
 
     # --- queueing (each takes sequence numbers from ``seq0`` on) ------------------------------
     def mocap(self, seq0: int, block: MocapBlock) -> None:
@@ -120,13 +117,6 @@ class TickQueue:
             idx, rows = tuple(i for i, k in zip(idx, sent.tolist()) if k), rows[sent]
         self._sp.setdefault(idx, []).append((seq, ns, rows))
 
-    def plan(self, seq: int, ns: int, i: int, times_ns: np.ndarray, p: np.ndarray, v: np.ndarray,
-             a: np.ndarray) -> None:
-        """A plan of vehicle ``i`` made at ``ns``: knots at ``times_ns`` (K,) bag ns, positions
-        ``p``, velocities ``v``, accelerations ``a`` (K, 3). On ``/<name>/plan`` (``nav_msgs/Path``,
-        poses stamped with their times), then ``/<name>/plan/trajectory`` (times from ``ns``)."""
-        self._plans.setdefault((i, len(times_ns)), []).append((seq, ns, times_ns, p, v, a))
-
     # --- rows ---------------------------------------------------------------------------------
     def parts(self) -> list[Part]:
         """Everything queued as parts (one per layout), the queue emptied."""
@@ -147,15 +137,6 @@ class TickQueue:
             z[bad] = w[bad] = np.nan  # no rotation to tell (not the sign of NaN sin(inf) has)
             joints = np.concatenate((v[:, :, 0:3], z, w, v[:, :, 3:9]), axis=2).reshape(len(seq), -1)
             out.append(Part(("sp", idx), self._sp_conn, seq, ns, np.concatenate((stamps(ns), joints), axis=1)))
-        for (i, k), blocks in self._plans.items():
-            seq, ns = np.array([b[0] for b in blocks]), np.array([b[1] for b in blocks])
-            t, p, v, a = (np.stack([b[j] for b in blocks]) for j in range(2, 6))  # (B, K), (B, K, 3)
-            n = len(seq)
-            poses = np.concatenate((stamps(t), p), axis=2).reshape(n, -1)
-            points = np.concatenate((p, v, a, stamps(t - ns[:, None])), axis=2).reshape(n, -1)
-            path, traj = self._plan_conns[i]
-            out.append(Part(("path", i, k), path, seq, ns, np.concatenate((stamps(ns), poses), axis=1)))
-            out.append(Part(("traj", i, k), traj, seq + 1, ns, np.concatenate((stamps(ns), points), axis=1)))
         self._clear()
         return out
 

@@ -54,20 +54,6 @@ def _joint_paths(j: int) -> list[tuple[str, str]]:
             + [(f"{at}{part}.{j}.linear.{c}", "f8") for part in ("velocities", "accelerations") for c in "xyz"])
 
 
-def _plan_pose_paths(j: int) -> list[tuple[str, str]]:
-    """Pose ``j`` of a plan's Path: its stamp (the knot's time) and position."""
-    return ([(f"poses.{j}.header.stamp.sec", "i4"), (f"poses.{j}.header.stamp.nanosec", "u4")]
-            + [(f"poses.{j}.pose.position.{c}", "f8") for c in "xyz"])
-
-
-def _plan_point_paths(j: int) -> list[tuple[str, str]]:
-    """Point ``j`` of a plan's trajectory: position, velocity, acceleration, time from start."""
-    at = f"points.{j}."
-    return ([(f"{at}transforms.0.translation.{c}", "f8") for c in "xyz"]
-            + [(f"{at}{part}.0.linear.{c}", "f8") for part in ("velocities", "accelerations") for c in "xyz"]
-            + [(f"{at}time_from_start.sec", "i4"), (f"{at}time_from_start.nanosec", "u4")])
-
-
 class Encoder:
     """Fills, serializes and writes the messages of a bag of vehicles ``names`` (see the module
     docstring): ``conns`` maps each topic to its connection, ``write(connection, log ns, data)``
@@ -96,10 +82,10 @@ class Encoder:
         self.odom = [self._odometry(n) for n in names]
         self.odom_conns = [conns.get(f"/truth/{n}/odom") for n in names]
         self.tf_conn = conns[M.TOPIC_TF]
+        self.plan_points: list[list] = [[] for _ in names]  # per vehicle: (pose, point) pairs, grown as needed
         self.selection = selection or MocapSelection(len(names), 0, "bag")  # what motion capture is new
-        plans = [(conns[f"/{n}/plan"], conns[f"/{n}/plan/trajectory"]) for n in names]
-        self.ticks = TickQueue(self.vicon_conns, self.odom_conns, self.tf_conn, self.setpoints_conn, plans,
-                               len(names), self.selection)  # the tick messages (and plans), queued as arrays
+        self.ticks = TickQueue(self.vicon_conns, self.odom_conns, self.tf_conn, self.setpoints_conn, len(names),
+                               self.selection)  # the tick messages, queued as arrays
         self._records = 0  # records so far: a record's messages have sequence numbers from record * SUB on
         self._seq = self.reserve()  # the sequence number of the next message put: the order of the bag
         self._plain: list[tuple[int, Any, int, Any]] = []  # (seq, connection, ns, CDR bytes)
@@ -147,12 +133,10 @@ class Encoder:
     def _layout(self, key: tuple, k: int) -> Layout | Plain:
         """The layout of ``key`` for ``k`` messages: kept for a vehicle's topic, and for a set of
         frames or vehicles seen twice (while fewer than MAX_LAYOUTS are kept); else used once."""
-        if key[0] == "path":
-            key = ("path", key[2])  # a Path's bytes name no vehicle
         lay = self._layouts.get(key)
         if lay is not None:
             return lay
-        kind, what = key[:2]
+        kind, what = key
         if kind == "vicon":
             msgtype, template, paths = M.T_TF, self.vicon_msgs[what], _tf_paths()
         elif kind == "odom":
@@ -160,24 +144,12 @@ class Encoder:
         elif kind == "tf":
             msgtype, template = M.T_TFMSG, self.ty[M.T_TFMSG]([self._stamped(self.tf_frames[i]) for i in what])
             paths = [f for j in range(len(what)) for f in _tf_paths(f"transforms.{j}.")]
-        elif kind == "path":  # a plan of ``what`` knots (the same for every vehicle)
-            msgtype = M.T_PATH
-            template = self.ty[M.T_PATH](self.header(0), [self.ty[M.T_POSE](
-                self.header(0), self._pose(self._xyz(self._point), self._quat(0.0, 0.0, 0.0, 1.0))) for _ in range(what)])
-            paths = [("header.stamp.sec", "i4"), ("header.stamp.nanosec", "u4")]
-            paths += [f for j in range(what) for f in _plan_pose_paths(j)]
-        elif kind == "traj":  # a plan of vehicle ``what`` with ``key[2]`` knots
-            k = key[2]
-            msgtype = M.T_TRAJ
-            template = self.ty[M.T_TRAJ](self.header(0), [self.names[what]], [self._traj_point() for _ in range(k)])
-            paths = [("header.stamp.sec", "i4"), ("header.stamp.nanosec", "u4")]
-            paths += [f for j in range(k) for f in _plan_point_paths(j)]
         else:  # "sp": the setpoints of vehicles ``what``
             msgtype = M.T_TRAJ
             template = self.ty[M.T_TRAJ](self.header(0), [self.names[i] for i in what], [self._traj_point(len(what))])
             paths = [("header.stamp.sec", "i4"), ("header.stamp.nanosec", "u4")]
             paths += [f for j in range(len(what)) for f in _joint_paths(j)]
-        if kind in ("vicon", "odom"):  # a vehicle's topic
+        if kind in ("vicon", "odom"):
             keep = True
         else:
             if len(self._seen) > 16 * MAX_LAYOUTS:
@@ -227,7 +199,49 @@ class Encoder:
             ty["geometry_msgs/msg/Twist"](self._xyz(self._vec), self._xyz(self._vec)), self._zero36)
         return ty[M.T_ODOM](self.header(0), M.TRUTH_PREFIX + name, pose, twist)
 
-    # --- the other messages (serialized when the queue is written) ---------------------------
+    @staticmethod
+    def _stamp(header: Any, ns: int) -> None:
+        header.stamp.sec, header.stamp.nanosec = divmod(ns, NS)
+
+    @staticmethod
+    def _set3(v: Any, p: Sequence[float]) -> None:
+        v.x, v.y, v.z = p
+
+    @staticmethod
+    def _fill(tr: Any, vel: Any, acc: Any, p: Sequence[float], yaw: float, v: Sequence[float],
+              a: Sequence[float]) -> None:
+        """One joint of a MultiDOFJointTrajectoryPoint: transform, velocity and acceleration twists."""
+        t = tr.translation
+        t.x, t.y, t.z = p
+        r = tr.rotation
+        r.z, r.w = math.sin(yaw / 2), math.cos(yaw / 2)
+        lin = vel.linear
+        lin.x, lin.y, lin.z = v
+        lin = acc.linear
+        lin.x, lin.y, lin.z = a
+
+    # --- what a run records (the tick messages: ``ticks``) ------------------------------------
+    def plan(self, ns: int, i: int, times_ns: Sequence[int], p: Sequence[Sequence[float]],
+             v: Sequence[Sequence[float]], a: Sequence[Sequence[float]]) -> None:
+        """A plan of vehicle ``i`` made at ``ns``: ``/<name>/plan`` (``nav_msgs/Path``, poses
+        stamped with their times) and ``/<name>/plan/trajectory`` (with velocities and
+        accelerations, times from ``ns``)."""
+        name, k = self.names[i], len(times_ns)
+        cache = self.plan_points[i]
+        while len(cache) < k:
+            cache.append((self.ty[M.T_POSE](self.header(0), self._pose(self._xyz(self._point),
+                                                                      self._quat(0.0, 0.0, 0.0, 1.0))),
+                          self._traj_point()))
+        for (pose, pt), t, pk, vk, ak in zip(cache, times_ns, p, v, a):
+            self._stamp(pose.header, t)
+            self._set3(pose.pose.position, pk)
+            self._fill(pt.transforms[0], pt.velocities[0], pt.accelerations[0], pk, 0.0, vk, ak)
+            pt.time_from_start.sec, pt.time_from_start.nanosec = divmod(t - ns, NS)
+        head = self.header(ns)
+        self.put(f"/{name}/plan", ns, self.ty[M.T_PATH](head, [c[0] for c in cache[:k]]), M.T_PATH)
+        self.put(f"/{name}/plan/trajectory", ns, self.ty[M.T_TRAJ](head, [name], [c[1] for c in cache[:k]]),
+                 M.T_TRAJ)
+
     def contact(self, ns: int, body_a: str, body_b: str, position: Sequence[float], force: float) -> None:
         msg = self.ty[M.T_CONTACT](self.header(ns), body_a, body_b, self._point(*map(float, position)), float(force))
         self.put(M.TOPIC_CONTACTS, ns, msg, M.T_CONTACT)

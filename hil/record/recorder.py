@@ -273,16 +273,16 @@ class BagRecorder:
         k = len(times)
         arrays = []
         for nm in ("positions", "velocities", "accelerations"):
-            arr = np.array(getattr(trajectory, nm), dtype=np.float64)  # copies: written later
+            arr = np.asarray(getattr(trajectory, nm), dtype=np.float64)
             if arr.shape != (k, 3):
                 raise BagError(f"{self._path}: plan {nm} of {vehicle} is {arr.shape}, expected ({k}, 3)")
-            arrays.append(arr)
+            arrays.append(arr.tolist())
         if not np.all(np.isfinite(times)):
             raise BagError(f"{self._path}: plan time must be finite, got {times}")
         times_ns = np.rint(times * 1e9).astype(np.int64) + self._origin
         if k and times_ns.min() < 0:
             raise BagError(f"{self._path}: plan time {times.min()} s is before the bag's time origin")
-        self._tick(self._ticks.plan, self._ns(time_s), self._index[vehicle], times_ns, *arrays)
+        self._do(self._enc.plan, self._ns(time_s), self._index[vehicle], times_ns.tolist(), *arrays)
 
     def record_event(self, event: SafetyEvent | InfeasibleEvent) -> None:
         """Record a safety event (``hil.interface.SafetyEvent``) or an :class:`InfeasibleEvent`
