@@ -6,9 +6,10 @@ field says otherwise.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -29,6 +30,8 @@ __all__ = [
     "SetpointStream",
     "SignalExit",
     "TruthStream",
+    "as_contact",
+    "json_default",
 ]
 
 # Events of a normal flight: logged at INFO (and on /rosout); every other kind needs a look.
@@ -85,6 +88,27 @@ class Contact:
     body_b: str
     position: tuple[float, float, float]
     normal_force: float
+
+
+def as_contact(c: Contact | dict) -> Contact:
+    """A :class:`Contact`, or a dict with ``time`` s and ``bodies`` (two names; or ``body_a``,
+    ``body_b``), optionally ``position`` (3,) m and ``normal_force`` N, as one."""
+    if not isinstance(c, dict):
+        return c
+    bodies = list(c.get("bodies", (c.get("body_a", ""), c.get("body_b", ""))))
+    return Contact(float(c["time"]), str(bodies[0]), str(bodies[1]) if len(bodies) > 1 else "",
+                   tuple(c.get("position", (math.nan,) * 3)), float(c.get("normal_force", math.nan)))
+
+
+def json_default(obj: Any) -> Any:
+    """``json.dumps``' ``default`` for an event's data: numpy arrays and numbers, sets, tuples."""
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, (set, frozenset, tuple)):
+        return list(obj)
+    return str(obj)
 
 
 @dataclass(frozen=True)

@@ -3,11 +3,13 @@
 :class:`Encoder` keeps one message object per vehicle and topic (the typestore's generated
 classes: a ``TransformStamped`` per ``/vicon/`` topic, an ``Odometry`` per truth topic, ...),
 made when the bag opens. The messages written every tick (motion capture, ``/tf``, setpoints,
-truth) are queued as rows of numbers, one per message, each under the layout of its message
-(:mod:`hil.record.layout`: the vehicle, or the set of frames or vehicles it holds); :meth:`emit`
-serializes every queued row of a layout at once with numpy and writes all messages (rosbags'
-``Writer.write``) in the order they were recorded. The other messages are serialized when they
-are recorded (``Typestore.serialize_cdr``) and wait in the same queue. Topics and types:
+truth) wait in :attr:`Encoder.ticks` (:class:`hil.record.batches.TickQueue`) as the arrays they
+were recorded in; :meth:`Encoder.emit` turns them into rows, serializes the rows of each layout
+at once with numpy (:mod:`hil.record.layout`: the vehicle, or the set of frames or vehicles a
+message holds) and writes every message (rosbags' ``Writer.write``). The other messages are
+serialized when the queue is written (``Typestore.serialize_cdr``). Every message has a sequence
+number, the order it was recorded in (a record's messages from :meth:`Encoder.reserve` on), the
+tie-break of the log-time order they are written in. Topics and types:
 :mod:`hil.record.messages`. Every time is absolute bag ns (the origin included).
 """
 

@@ -3,8 +3,10 @@
 The bag is a rosbag2 directory (``metadata.yaml`` + one ``.mcap`` file), bag format version 8,
 MCAP storage with zstd chunks; topics and types in :mod:`hil.record.messages`. The recorder
 checks and copies what it is given and queues it; the bag writer (:mod:`hil.record.writer`,
-rosbags' ``Writer``) writes the queue in batches, the messages of one layout serialized
-together (:mod:`hil.record.encode`, :mod:`hil.record.layout`). What the bag says about its run:
+rosbags' ``Writer``) writes the queue in batches: which motion-capture samples are new
+(:mod:`hil.record.samples`), the rows of the messages written every tick
+(:mod:`hil.record.batches`) and their bytes (:mod:`hil.record.encode`, :mod:`hil.record.layout`)
+are worked out for a whole batch at once. What the bag says about its run:
 :mod:`hil.record.metadata`.
 
 Time: every stamp is ``time_origin_ns`` plus the fleet clock in integer ns, and every time the
@@ -35,11 +37,11 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 
 from hil.interface import Clock, Fleet, MocapArrivals, PoseSnapshot, SafetyEvent, SetpointBatch, VehicleStatus
-from hil.record.contents import BagError, Contact, InfeasibleEvent, MocapSamples, SignalExit
+from hil.record.contents import BagError, Contact, InfeasibleEvent, MocapSamples, SignalExit, as_contact, json_default
 from hil.record import metadata
 from hil.record.messages import load_msg_definitions
 from hil.record.scene import Scene
-from hil.record.samples import MocapBlock, on_ns_grid
+from hil.record.samples import block_of, on_ns_grid
 from hil.record.signals import SignalGuard
 from hil.record.writer import BagWriter, WriterConfig
 
@@ -61,16 +63,6 @@ def _close_open_recorders() -> None:
 
 
 atexit.register(_close_open_recorders)
-
-
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, (set, frozenset, tuple)):
-        return list(obj)
-    return str(obj)
 
 
 class BagRecorder:
@@ -169,20 +161,17 @@ class BagRecorder:
                      rows: np.ndarray | None = None, *, seen: bool = True) -> None:
         """Record motion-capture samples. Three forms:
 
-        - ``record_mocap(snapshot)``: rows in the recorder's ``names`` order, deduplicated: a
-          vehicle's sample is recorded when it is valid and captured after every sample of it
-          recorded before (an occluded vehicle repeats its last sample; vicon_bridge publishes
-          nothing then);
+        - ``record_mocap(snapshot)``: rows in the recorder's ``names`` order; a vehicle's sample
+          is recorded when valid and captured after every one of it recorded before (an occluded
+          vehicle repeats its last sample; vicon_bridge publishes nothing then);
         - ``record_mocap(names, snapshot, rows=None)``: the same with rows labelled by ``names``;
           ``rows`` (indices) limits it to those rows;
         - ``record_mocap(MocapSamples(...))``: every row as given.
 
-        Each sample goes to its ``/vicon/`` topic at its arrival time (from the backend's
-        arrivals tap instead, when :meth:`watch` was given one: it has every sample) and, the
-        first time the run sees it, with the others it sees then to ``/tf`` at the clock's time
-        now. ``seen=False`` is a background poll (:meth:`watch`): the run does not see these
-        yet. Which samples are new is worked out when the queue is written, for many records at
-        once (:mod:`hil.record.samples`)."""
+        Each sample goes to its ``/vicon/`` topic at its arrival time (with the arrivals tap of
+        :meth:`watch`, from the tap instead) and, the first time the run sees it, to ``/tf`` at
+        the clock's time now (``seen=False``: a background poll, not seen yet). Which samples
+        are new is worked out when the queue is written (:mod:`hil.record.samples`)."""
         force = isinstance(data, MocapSamples)
         if force:
             labels = tuple(data.names)
@@ -200,29 +189,15 @@ class BagRecorder:
             if key == self._last_snapshot.get(slot):
                 return  # the same samples as the last snapshot (the common case when polled often)
             self._last_snapshot[slot] = key
-        try:
-            caps = caps.reshape(m)
-            arrs = np.array(data.arrival_times, dtype=float).reshape(m)
-            valid = np.ones(m, dtype=bool) if force else np.array(data.valid, dtype=bool).reshape(m)
-            pos = np.array(data.positions, dtype=float).reshape(m, 3)
-            quat = np.array(data.quaternions, dtype=float).reshape(m, 4)
-        except ValueError as err:
-            raise BagError(f"{self._path}: motion capture of {m} vehicles: {err}") from err
-        if force and not (np.isfinite(caps).all() and np.isfinite(arrs).all()):
-            raise BagError(f"{self._path}: motion-capture times must be finite, got {caps}, {arrs}")
-        if rows is not None and not force:
-            picked = np.zeros(m, dtype=bool)
-            picked[np.asarray(rows, dtype=np.int64).reshape(-1)] = True
-            valid &= picked
-        tf_ns = None
+        block = block_of(idx, data, caps, rows, force, vicon=force or self._bag.tap is None, where=str(self._path))
         if seen or force:
             if self._clock is not None:
                 tf_ns = self._ns(self._clock.now())
             else:  # no clock: when the newest of them was captured
-                tf_ns = self._ns(float(np.max(caps[valid & np.isfinite(caps)], initial=0.0)))
+                tf_ns = self._ns(float(np.max(caps[block.valid & np.isfinite(caps)], initial=0.0)))
+            block = block._replace(tf_ns=tf_ns)
         if m:
-            self._tick(self._ticks.mocap, MocapBlock(idx, caps, arrs, valid, pos, quat, tf_ns, force,
-                                                     force or self._bag.tap is None))
+            self._tick(self._ticks.mocap, block)
 
     def record_setpoints(self, time_s: float, names: Sequence[str], batch: SetpointBatch) -> None:
         """Record the setpoints sent at ``time_s`` (fleet clock, s); ``names`` label the batch's
@@ -292,7 +267,7 @@ class BagRecorder:
             event = InfeasibleEvent(event.time, event.vehicle, str(event.data.get("stage", "planner")),
                                     event.kind.split(":", 1)[1], event.detail, int(event.data.get("iteration", 0)))
         if isinstance(event, SafetyEvent):
-            data = json.dumps(event.data or {}, default=_json_default, sort_keys=True)
+            data = json.dumps(event.data or {}, default=json_default, sort_keys=True)
             self._do(self._enc.safety, ns, event.vehicle, event.kind, event.detail, data, self._event_source(event))
         elif isinstance(event, InfeasibleEvent):
             self._do(self._enc.infeasible, ns, event.vehicle, event.stage, event.reason, event.detail,
@@ -488,14 +463,8 @@ class BagRecorder:
         return "run" if self._watching else ""
 
     def _contacts(self, contacts: Iterable[Contact | dict]) -> list[tuple]:
-        out = []
-        for c in contacts:
-            if isinstance(c, dict):
-                bodies = list(c.get("bodies", (c.get("body_a", ""), c.get("body_b", ""))))
-                c = Contact(float(c["time"]), str(bodies[0]), str(bodies[1]) if len(bodies) > 1 else "",
-                            tuple(c.get("position", (math.nan,) * 3)), float(c.get("normal_force", math.nan)))
-            out.append((self._ns(c.time), c.body_a, c.body_b, tuple(map(float, c.position)), float(c.normal_force)))
-        return out
+        return [(self._ns(c.time), c.body_a, c.body_b, tuple(map(float, c.position)), float(c.normal_force))
+                for c in map(as_contact, contacts)]
 
     def _check_vehicle(self, name: str) -> None:
         if name not in self._index:

@@ -21,7 +21,7 @@ from hil.record.contents import BagError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["MocapBlock", "MocapSelection", "Picked", "as_array", "on_ns_grid", "record_highs", "to_ns"]
+__all__ = ["MocapBlock", "MocapSelection", "Picked", "as_array", "block_of", "on_ns_grid", "record_highs", "to_ns"]
 
 
 def on_ns_grid(t: Any) -> np.ndarray:
@@ -58,6 +58,29 @@ class MocapBlock(NamedTuple):  # a tuple: made at every read
     tf_ns: int | None = None
     force: bool = False
     vicon: bool = True
+
+
+def block_of(idx: np.ndarray, data: Any, caps: np.ndarray, rows: Any, force: bool, vicon: bool,
+             where: str) -> MocapBlock:
+    """The block of a snapshot or MocapSamples ``data`` (rows of vehicles ``idx``, its capture
+    times ``caps`` copied already), in arrays of its own; ``rows`` limits a snapshot to those
+    rows; ``force``: MocapSamples, written as they are (their times must be finite)."""
+    m = len(idx)
+    try:
+        caps = caps.reshape(m)
+        arrs = np.array(data.arrival_times, dtype=float).reshape(m)
+        valid = np.ones(m, dtype=bool) if force else np.array(data.valid, dtype=bool).reshape(m)
+        pos = np.array(data.positions, dtype=float).reshape(m, 3)
+        quat = np.array(data.quaternions, dtype=float).reshape(m, 4)
+    except ValueError as err:
+        raise BagError(f"{where}: motion capture of {m} vehicles: {err}") from err
+    if force and not (np.isfinite(caps).all() and np.isfinite(arrs).all()):
+        raise BagError(f"{where}: motion-capture times must be finite, got {caps}, {arrs}")
+    if rows is not None and not force:
+        picked = np.zeros(m, dtype=bool)
+        picked[np.asarray(rows, dtype=np.int64).reshape(-1)] = True
+        valid &= picked
+    return MocapBlock(idx, caps, arrs, valid, pos, quat, None, force, vicon)
 
 
 @dataclass(frozen=True, eq=False)

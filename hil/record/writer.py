@@ -5,10 +5,12 @@ chunks) with rosbags' ``Writer`` (``set_compression``, ``set_custom_data``, ``op
 ``add_connection``, ``write``, ``close``), declares every topic of the run
 (:func:`hil.record.messages.topics_of`) and hands the connections and ``Writer.write`` to
 :class:`hil.record.encode.Encoder`, which fills, serializes and writes the messages. Records
-(checked and copied by the recorder) wait in a queue and are written ``BATCH`` at a time: the
-messages of one layout are then serialized together with numpy (:mod:`hil.record.layout`), and
-the same few functions over and over stay in the CPU's caches, which the run loop's own work
-(physics, solvers) empties between two ticks.
+(checked and copied by the recorder) wait, and are written ``BATCH`` at a time (:meth:`drain`),
+with the poses the run read (``reads``) and what the backend's arrivals tap (``tap``) has by
+then: the messages of one layout are then made and serialized together with numpy
+(:mod:`hil.record.batches`, :mod:`hil.record.layout`). A record call does little more than
+keep its arrays: it runs between two ticks of physics and solvers, whose work has emptied the
+CPU's caches, where the same few functions over many records at once stay in them.
 Every call is made under ``lock``.
 
 Crash safety: every ``flush_interval_s`` of wall time a flusher thread asks for a flush, and the
