@@ -201,3 +201,17 @@ def test_truth_with_velocities_on_odometry_and_poses_alone_on_tf(tmp_path):
     with open(tmp_path / "b" / "b.mcap", "rb") as f:
         topics = [c.topic for _, c, _ in make_reader(f).iter_messages()]
     assert topics.count("/truth/cf2/odom") == 3
+
+
+def test_truth_twists_do_not_depend_on_the_batch_they_are_written_in():
+    """A truth row's body-frame twist is the same bytes whether it is rotated alone or with a
+    thousand others (a matrix product's rounding depends on how many rows it is given: the bag
+    would then depend on when the queue was written)."""
+    rng = np.random.default_rng(7)
+    q = rng.normal(size=(4000, 4))
+    v = rng.normal(size=(4000, 3, 2)) * 10.0 ** rng.integers(-3, 4, size=(4000, 1, 1))
+    whole = to_body(q, v)
+    for n in (1, 3, 4, 7, 200):  # batches of n rows
+        parts = np.concatenate([to_body(q[s:s + n], v[s:s + n]) for s in range(0, 4000, n)])
+        assert whole.tobytes() == parts.tobytes(), n
+    np.testing.assert_allclose(np.linalg.norm(whole, axis=1), np.linalg.norm(v, axis=1), rtol=1e-12)  # a rotation
