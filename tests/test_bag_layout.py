@@ -215,3 +215,22 @@ def test_truth_twists_do_not_depend_on_the_batch_they_are_written_in():
         parts = np.concatenate([to_body(q[s:s + n], v[s:s + n]) for s in range(0, 4000, n)])
         assert whole.tobytes() == parts.tobytes(), n
     np.testing.assert_allclose(np.linalg.norm(whole, axis=1), np.linalg.norm(v, axis=1), rtol=1e-12)  # a rotation
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 3), st.integers(0, 50)), min_size=0, max_size=40),
+       st.lists(st.integers(-1, 30), min_size=4, max_size=4), st.booleans())
+def test_new_samples_are_those_newer_than_all_before_of_their_vehicle(samples, last, far):
+    """hil.record.samples.record_highs, vectorised, keeps what a ground station's latest-pose
+    view keeps taking samples one by one: each newer than every earlier one of its vehicle (and
+    than the newest already written); ``far`` spreads the times over 2^62 ns (the fallback)."""
+    from hil.record.samples import record_highs
+
+    veh = np.array([s[0] for s in samples], dtype=np.int64)
+    ns = np.array([s[1] for s in samples], dtype=np.int64) * (2**56 if far else 1)
+    marks = np.array(last, dtype=np.int64) * (2**56 if far else 1)
+    want, high = [], marks.copy()
+    for v, t in zip(veh.tolist(), ns.tolist()):
+        want.append(t > high[v])
+        high[v] = max(high[v], t)
+    np.testing.assert_array_equal(record_highs(veh, ns, marks), np.array(want, dtype=bool))
