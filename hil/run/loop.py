@@ -55,8 +55,7 @@ class _Run:
         self.clock = fleet.clock
         self.truth = truth
         self.rec = recorder
-        # the poses the run reads go on /tf: recorded here unless the fleet is the recorder's watch
-        self.record_reads = recorder is not None and not recorder.watches(fleet)
+        self.record_reads = recorder is not None and not recorder.watches(fleet)  # a watch records them itself
         self.frame_hook = frame_hook
         self.progress = progress
         self.stop = stop
@@ -182,8 +181,7 @@ class _Run:
         if self.truth is not None:
             observed = np.asarray(self.truth.positions(), dtype=float)
             if self.rec is not None:
-                self.rec.record_truth(t, self.names, observed,
-                                      np.asarray(self.truth.quaternions(), dtype=float), *twists(self.truth))
+                self.rec.record_truth(t, self.names, observed, self.truth.quaternions(), *twists(self.truth))
         self.log.tick(t, batch.positions, observed, self.active)
 
     def _stream_once(self) -> None:
