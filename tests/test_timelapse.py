@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from testbed.camera import Camera, CameraConfig
+from testbed.camera import Camera, CameraConfig, Frame
 from testbed.timelapse import (
     PALETTE, Timelapse, VideoWriter, clean_background, compose_timelapse, mask_centroids,
     project_tracks, write_png, write_video,
@@ -177,8 +177,7 @@ def test_video_writer_refuses_mixed_sizes_and_empty_videos(tmp_path):
         VideoWriter(tmp_path / "bad.mp4", fps=0.0)
 
 
-def fake_frame(t: float) -> "Frame":
-    from testbed.camera import Frame
+def fake_frame(t: float) -> Frame:
     return Frame(t, np.zeros((4, 4, 3), np.uint8), np.full((4, 4), -1, np.int32),
                  np.ones((4, 4), np.float32), "room", 0.05, 50.0)
 

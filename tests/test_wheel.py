@@ -29,7 +29,7 @@ CODE = ("drones", "guidance", "testbed", "hil")
 def test_every_package_of_the_source_tree_is_in_the_wheel_list():
     listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
     found = {".".join(p.parent.relative_to(ROOT).parts) for top in CODE for p in (ROOT / top).rglob("__init__.py")}
-    assert found - listed == set(), f"add these packages to [tool.setuptools] packages in pyproject.toml"
+    assert found - listed == set(), "add these packages to [tool.setuptools] packages in pyproject.toml"
     assert "fft_data" in listed
 
 

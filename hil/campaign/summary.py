@@ -130,7 +130,6 @@ def write_markdown(campaign: Mapping[str, Any], path: Path) -> None:
                 continue
             row.append(_stats([r[m] for r in done if r.get(m) is not None]))
         its = [r.get("iterations_to_converge") for r in done]
-        reached = [i for i in its if i is not None]
         row.append(_iterations(its))
         lines.append("| " + " | ".join(row) + " |")
     failed = [r for r in runs if r.get("error")]

@@ -21,7 +21,7 @@ from hil.record.contents import BagError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["MocapBlock", "MocapSelection", "Picked", "as_array", "block_of", "on_ns_grid", "record_highs", "to_ns"]
+__all__ = ["MocapBlock", "MocapSelection", "Picked", "block_of", "on_ns_grid", "record_highs", "to_ns"]
 
 
 def on_ns_grid(t: Any) -> np.ndarray:
@@ -32,14 +32,6 @@ def on_ns_grid(t: Any) -> np.ndarray:
 def to_ns(t: np.ndarray, origin: int) -> np.ndarray:
     """Finite times ``t`` (s, fleet clock) as int64 bag ns: ``origin + round(t * 1e9)``."""
     return np.rint(t * 1e9).astype(np.int64) + origin
-
-
-def as_array(x: Any, n: int, k: int) -> np.ndarray:
-    """A float copy of ``x`` as (n, k)."""
-    try:
-        return np.array(x, dtype=float).reshape(n, k)
-    except ValueError as err:
-        raise BagError(f"expected {n} x {k} values, got shape {np.shape(x)}") from err
 
 
 class MocapBlock(NamedTuple):  # a tuple: made at every read
