@@ -79,7 +79,12 @@ def test_ctrl_c_keeps_finished_runs_then_resume_finishes_and_a_failed_run_is_rec
     def ctrl_c(entry, done, total):
         signal.raise_signal(signal.SIGINT)       # the Ctrl-C of a terminal, after the first run
 
-    first = run_campaign(spec, tmp_path, workers=2, progress=ctrl_c)
+    # a terminal's handler: a process started in the background inherits SIGINT ignored
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        first = run_campaign(spec, tmp_path, workers=2, progress=ctrl_c)
+    finally:
+        signal.signal(signal.SIGINT, old)
     partial = json.loads((tmp_path / "campaign.json").read_text())
     assert first.status == partial["status"] == "interrupted"
     assert 1 <= len(partial["runs"]) < 4 and first.flown == len(partial["runs"])
