@@ -16,6 +16,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from drones.rotations import quat_from_yaw
 from hil.record.samples import MocapBlock, MocapSelection
 
 __all__ = ["NS", "SUB", "Part", "TickQueue", "to_body"]
@@ -85,7 +86,7 @@ class TickQueue:
     def _clear(self) -> None:
         self._mocap: list[tuple[int, MocapBlock]] = []
         self._tf: dict[tuple, list[tuple]] = {}  # frames: [(seq (B,), ns (B,), capture ns (B, k), p, q)]
-        self._truth: dict[tuple, list[tuple]] = {}  # (vehicles, with twists): [(seq, ns, rows (n, 13))]
+        self._truth: dict[tuple, list[tuple]] = {}  # (vehicles, q, v, w given): [(seq, ns, p, q, v, w)]
         self._sp: dict[tuple, list[tuple]] = {}  # vehicles: [(seq, ns, rows (m, 10))]
 
     def __bool__(self) -> bool:
@@ -130,12 +131,12 @@ class TickQueue:
         for idx, blocks in self._sp.items():
             seq, ns = np.array([b[0] for b in blocks]), np.array([b[1] for b in blocks])
             v = np.stack([b[2] for b in blocks])  # (B, m, 10)
+            yaw = v[:, :, 9].reshape(-1)
             with np.errstate(invalid="ignore"):
-                half = v[:, :, 9:10] / 2
-                z, w = np.sin(half), np.cos(half)
-            bad = ~np.isfinite(half)
-            z[bad] = w[bad] = np.nan  # no rotation to tell (not the sign of NaN sin(inf) has)
-            joints = np.concatenate((v[:, :, 0:3], z, w, v[:, :, 3:9]), axis=2).reshape(len(seq), -1)
+                zw = quat_from_yaw(yaw)[:, 2:4]
+            zw[~np.isfinite(yaw)] = np.nan  # no rotation to tell (not the sign of NaN sin(inf) has)
+            joints = np.concatenate((v[:, :, 0:3], zw.reshape(v.shape[0], v.shape[1], 2), v[:, :, 3:9]),
+                                    axis=2).reshape(len(seq), -1)
             out.append(Part(("sp", idx), self._sp_conn, seq, ns, np.concatenate((stamps(ns), joints), axis=1)))
         self._clear()
         return out

@@ -113,8 +113,6 @@ class BagRecorder:
         self._lock = threading.RLock()
         self._guard = SignalGuard(f"bag {self._path}")
         self._closed = False
-        self._last_snapshot: dict[tuple, bytes] = {}  # per kind of snapshot: the capture times of the last
-        self._watching = False
         self._watched: "weakref.WeakSet[Fleet]" = weakref.WeakSet()  # the fleets watch() made
         self._fleet_events: dict[int, SafetyEvent] = {}
         version = metadata.project_version() if project_version is None else project_version
@@ -184,11 +182,6 @@ class BagRecorder:
         idx = self._all if labels == self._names else np.array(self._labels(labels, "mocap"), dtype=np.int64)
         m = len(idx)
         caps = np.array(data.capture_times, dtype=float)  # copies: written later
-        if not force:
-            key, slot = caps.tobytes(), (labels, seen, None if rows is None else np.asarray(rows).tobytes())
-            if key == self._last_snapshot.get(slot):
-                return  # the same samples as the last snapshot (the common case when polled often)
-            self._last_snapshot[slot] = key
         block = block_of(idx, data, caps, rows, force, vicon=force or self._bag.tap is None, where=str(self._path))
         if seen or force:
             if self._clock is not None:
@@ -335,7 +328,6 @@ class BagRecorder:
                     raise BagError(f"{self._path}: a second arrivals tap: the bag has one")
                 arrivals()  # the tap starts here: what arrived before is not this bag's
                 self._bag.tap = arrivals
-        self._watching = True
         watched = WatchedFleet(fleet, self, 0.0 if arrivals is not None else mocap_poll_s)
         self._watched.add(watched)
         return watched
@@ -460,7 +452,7 @@ class BagRecorder:
     def _event_source(self, event: SafetyEvent) -> str:
         if id(event) in self._fleet_events:
             return "fleet"
-        return "run" if self._watching else ""
+        return "run" if self._watched else ""  # a watched fleet's run
 
     def _contacts(self, contacts: Iterable[Contact | dict]) -> list[tuple]:
         return [(self._ns(c.time), c.body_a, c.body_b, tuple(map(float, c.position)), float(c.normal_force))
