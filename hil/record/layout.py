@@ -79,9 +79,9 @@ class Layout:
 
     def pack(self, rows: Sequence[Sequence[float]]) -> list:
         """The CDR bytes of one message per row (the rows of one uint8 array)."""
-        k, size = len(rows), self.size
+        k = len(rows)
         vals = np.array(rows, dtype=np.float64).reshape(k, -1)
-        buf = np.empty((k, size), dtype=np.uint8)
+        buf = np.empty((k, self.size), dtype=np.uint8)
         buf[:] = self.template
         for dtype, cols, idx in self._parts:
             buf[:, idx] = np.ascontiguousarray(vals[:, cols], dtype=dtype).view(np.uint8).reshape(k, len(cols), -1)
